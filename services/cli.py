@@ -20,6 +20,7 @@ from typing import Any
 
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
+from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
 
 EXAMPLES = """\
 examples:
@@ -38,7 +39,7 @@ def _common(p: argparse.ArgumentParser, *, rig_help: str = "rig id ([a-z0-9-]+)"
     p.add_argument("--config", metavar="FILE", help="deployment TOML (default: built-in "
                    "defaults, the report's parameters; see deploy/meshguard.toml)")
     p.add_argument("--rig", help=f"{rig_help}; overrides the config file")
-    p.add_argument("--router", metavar="ENDPOINT",
+    p.add_argument("--router", metavar="ENDPOINT", type=endpoint,
                    help="zenoh router to connect to (default from config: tcp/127.0.0.1:7447)")
 
 
@@ -87,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         "router", help="run the zenoh router (a Python router session)",
         description="Run the zenoh router every MeshGuard service connects to as a client "
                     "(zenoh's router is a Python session in router mode; no zenohd needed).")
-    router.add_argument("--listen", default="tcp/127.0.0.1:7447",
+    router.add_argument("--listen", default="tcp/127.0.0.1:7447", type=endpoint,
                         help="endpoint to listen on (tcp/127.0.0.1:7447)")
 
     run = sub.add_parser("run", help="run one service as this process",
@@ -131,13 +132,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="plant pace, × real time; 0 = unpaced (1)")
     up.add_argument("--lockstep", action="store_true", help="plant waits for each drive")
     up.add_argument("--revs", type=int, help="stop everything after N plant revolutions")
+    up.add_argument("--rigs", type=int, metavar="N", help="run N rigs, rig1 … rigN, on the "
+                    "one router (a plant, allocator, controller and monitor each)")
 
     status = sub.add_parser("status", help="list the live services of each rig",
                             description="List live services (rig, service, pid) from their "
                                         "liveliness tokens.")
     _common(status, rig_help="rig id, or '*' for all rigs (default '*')")
     status.add_argument("--json", action="store_true", help="print JSON")
-    status.add_argument("--timeout", type=float, default=2.0, help="seconds to wait (2)")
+    status.add_argument("--timeout", type=positive_seconds, default=2.0,
+                        help="seconds to wait for the router and the replies (2); no router: "
+                             "exit 1")
 
     alerts = sub.add_parser(
         "alerts", help="follow live fault alerts, or print the stored history",
@@ -150,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     alerts.add_argument("--severity", choices=("info", "warning", "alarm"), default="info",
                         help="minimum severity (info)")
     alerts.add_argument("--json", action="store_true", help="one JSON object per line")
-    alerts.add_argument("--timeout", type=float, default=5.0,
+    alerts.add_argument("--timeout", type=positive_seconds, default=5.0,
                         help="with --history: seconds to wait for the monitor (5)")
 
     echo = sub.add_parser("echo", help="print every message on a topic as a JSON line",
@@ -160,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     echo.add_argument("key", metavar="KEY", help="topic under meshguard/<rig>/, or a full key")
     _common(echo, rig_help="rig id, or '*' for all rigs")
     echo.add_argument("--count", type=int, help="exit after N messages")
-    echo.add_argument("--timeout", type=float, metavar="S",
+    echo.add_argument("--timeout", type=positive_seconds, metavar="S",
                       help="give up after S seconds (exit 1 if --count not reached)")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
     return parser
@@ -203,6 +208,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = load_config(args)
     if args.revs < 1:
         raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
+    if args.out and not os.path.isdir(os.path.dirname(args.out) or "."):
+        raise ConfigError(f"--out {args.out}: no directory {os.path.dirname(args.out)!r}")
     result = simulate(cfg, args.revs, ideal_control=args.control == "ideal")
     orders = tuple(cfg.gear.teeth * n for n in (1, 2, 3))
     info: dict[str, Any] = {"scenario": cfg.plant.scenario, "control": args.control,
@@ -241,10 +248,13 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from services.runtime import setup_logging
+    from services import runtime
 
     cfg = load_config(args)
-    setup_logging(args.service)
+    runtime.setup_logging(args.service)
+
+    def serve(fn: Callable[[Any], int]) -> int:
+        return runtime.serve(args.service, cfg.bus.router_endpoint, fn)
     if args.service == "plant":
         from services.plant.service import PlantOptions
         from services.plant.service import run as run_plant
@@ -254,19 +264,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.speed < 0:
             raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
         opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
-        return _with_stop(lambda stop: run_plant(cfg, opts, stop))
+        return serve(lambda stop: run_plant(cfg, opts, stop))
     if args.service == "allocator":
         from services.allocator.service import run as run_allocator
 
-        return _with_stop(lambda stop: run_allocator(cfg, stop))
+        return serve(lambda stop: run_allocator(cfg, stop))
     if args.service == "controller":
         from services.controller.service import run as run_controller
 
-        return _with_stop(lambda stop: run_controller(cfg, stop))
+        return serve(lambda stop: run_controller(cfg, stop))
     if args.service == "monitor":
         from services.monitor.service import run as run_monitor
 
-        return _with_stop(lambda stop: run_monitor(cfg, stop))
+        return serve(lambda stop: run_monitor(cfg, stop))
     raise ConfigError(f"unknown service {args.service!r}")  # pragma: no cover - argparse
 
 
@@ -302,8 +312,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
     if args.speed < 0:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
+    if args.rigs is not None and (args.rigs < 1 or args.rig):
+        raise ConfigError(f"--rigs {args.rigs}: must be ≥ 1, and not with --rig")
     setup_logging("up")
-    common = ["--router", cfg.bus.router_endpoint, "--rig", cfg.rig,
+    common = ["--router", cfg.bus.router_endpoint,
               *(["--config", args.config] if args.config else [])]
     plant = _passthrough(args, {"scenario": "--scenario", "fault_onset_rev": "--fault-onset-rev",
                                 "noise": "--noise", "seed": "--seed", "speed": "--speed",
@@ -313,21 +325,17 @@ def cmd_up(args: argparse.Namespace) -> int:
             "allocator": ["run", "allocator", *common],
             "controller": ["run", "controller", *common, *controller],
             "monitor": ["run", "monitor", *common]}
-    return _with_stop(lambda stop: up.run(cfg.bus.router_endpoint, cfg.rig, argv, stop))
+    rigs = [cfg.rig] if args.rigs is None else [f"rig{i}" for i in range(1, args.rigs + 1)]
+    return up.run(cfg.bus.router_endpoint, rigs, argv)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    import zenoh
-
     from services import up
+    from services.runtime import graceful_stop
 
     cfg, rig = _config_and_rig_selector(args, default="*")
-    try:
-        found = up.status(cfg.bus.router_endpoint, rig, args.timeout)
-    except zenoh.ZError as exc:
-        print(f"meshguard status: no router at {cfg.bus.router_endpoint} ({exc})",
-              file=sys.stderr)
-        return 1
+    with graceful_stop() as stop:
+        found = up.status(cfg.bus.router_endpoint, rig, timeout_s=args.timeout, stop=stop)
     if args.json:
         print(json.dumps(found))
     elif not found:
@@ -362,9 +370,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except ConfigError as exc:
+    except (ConfigError, EndpointError) as exc:
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RouterUnavailable as exc:
+        print(f"meshguard {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
-"""What every long-running MeshGuard process shares: logging set-up and graceful shutdown.
+"""What every long-running MeshGuard process shares: logging set-up, graceful shutdown, and
+waiting for the router.
 
 The shape follows uvicorn's server: start up, loop while ``not stop.is_set()``, shut down.
-SIGINT/SIGTERM set the flag; a second SIGINT forces an immediate exit; the original handlers
-are restored on the way out.
+SIGINT/SIGTERM set the flag; a second SIGINT forces an immediate exit (after ``on_force``);
+the original handlers are restored on the way out.
 """
 
 from __future__ import annotations
@@ -12,9 +13,14 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
+
+from common.bus import client_config
+from common.connect import ConnectInterrupted, RouterUnavailable, open_client
+
+ROUTER_WAIT_S = 10.0  # how long a service started by hand waits for its router
 
 
 def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
@@ -25,8 +31,9 @@ def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
 
 
 @contextmanager
-def graceful_stop() -> Iterator[threading.Event]:
-    """An event set by SIGINT/SIGTERM (only installable from the main thread)."""
+def graceful_stop(on_force: Callable[[], None] | None = None) -> Iterator[threading.Event]:
+    """An event set by SIGINT/SIGTERM (only installable from the main thread). A second
+    SIGINT calls ``on_force`` (e.g. kill the children) and exits with status 130."""
     stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield stop
@@ -34,6 +41,8 @@ def graceful_stop() -> Iterator[threading.Event]:
 
     def handler(signum: int, frame: FrameType | None) -> None:
         if stop.is_set() and signum == signal.SIGINT:
+            if on_force is not None:
+                on_force()
             os._exit(130)
         stop.set()
 
@@ -43,3 +52,33 @@ def graceful_stop() -> Iterator[threading.Event]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+def wait_for_router(endpoint: str, stop: threading.Event, *, log: logging.Logger,
+                    timeout_s: float = ROUTER_WAIT_S) -> None:
+    """Return once a router answers at ``endpoint`` (logging "waiting for router at …" if it
+    does not at once); :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is
+    set (:class:`ConnectInterrupted`)."""
+    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
+                     timeout_s=timeout_s, stop=stop, log=log):
+        pass
+
+
+def serve(service: str, endpoint: str, body: Callable[[threading.Event], int], *,
+          router_wait_s: float = ROUTER_WAIT_S) -> int:
+    """Run a service: signal handling, wait for the router, then ``body(stop)``.
+
+    Exit code: ``body``'s; 1 with one error line when no router answers within
+    ``router_wait_s``; 0 when stopped while waiting.
+    """
+    log = logging.getLogger(f"meshguard.{service}")
+    with graceful_stop() as stop:
+        try:
+            wait_for_router(endpoint, stop, log=log, timeout_s=router_wait_s)
+        except ConnectInterrupted:
+            log.info("stopped before the router answered")
+            return 0
+        except RouterUnavailable as exc:
+            log.error("%s", exc)
+            return 1
+        return body(stop)

@@ -1,168 +1,231 @@
-"""``meshguard up``: a zenoh router and every service as child processes, supervised.
+"""``meshguard up``: a zenoh router and, for each rig, every service as child processes,
+supervised.
 
-Children are ``meshguard router`` and ``meshguard run <service>`` with the flags passed
-through. A service that dies is restarted with exponential back-off; the plant finishing its
-``--revs`` ends the run. Ctrl-C / SIGTERM stop the services, then the router; exit code 0.
+Children are ``meshguard router`` and ``meshguard run <service> --rig <rig>`` with the flags
+passed through; every rig gets a plant, an allocator, a controller and a monitor, all on the
+one router. What a user can rely on:
+
+- A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
+  not start, and a program that is not a router on the port cannot make it hang.
+- Every child, the router included, is restarted when it dies, after an exponential back-off
+  (:class:`RestartPolicy`); the reason (exit status or signal) is logged. A child that dies
+  more than ``per_minute`` times in a minute ends the run (exit 1). The services reconnect to
+  a restarted router by themselves.
+- The children die with ``up``, even on ``kill -9`` (own process group, parent-death signal:
+  :mod:`services.procs`).
+- The plants finishing their ``--revs`` end the run. Ctrl-C / SIGTERM stop the services, then
+  the router (SIGTERM, 10 s, SIGKILL); exit 0. A second Ctrl-C kills every child at once.
+
 ``meshguard status`` lists the live services of each rig from their liveliness tokens.
 """
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import logging
 import queue
-import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
 from common import keys
 from common.bus import client_config
+from common.config import ConfigError
+from common.connect import open_client, parse_endpoint
+from services import procs
+from services.runtime import graceful_stop
 
 log = logging.getLogger("meshguard.up")
-BACKOFF_MAX_S = 30.0
-STOP_TIMEOUT_S = 10.0
+SERVICES = ("allocator", "controller", "monitor", "plant")  # started in this order
+ROUTER_START_S = 20.0
+SERVICES_START_S = 30.0
+POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """When to restart a child that died: ``initial_s`` after the first death in a minute,
+    doubling with each further one up to ``max_s``; never after ``per_minute`` restarts in
+    the last 60 s."""
+
+    initial_s: float = 0.25
+    max_s: float = 30.0
+    per_minute: int = 10
+
+    def delay_s(self, restarts: Sequence[float], now: float) -> float | None:
+        """Seconds to wait before the next restart, given the (monotonic) times of the
+        earlier ones; None: give up."""
+        recent = sum(now - t < 60.0 for t in restarts)
+        if recent >= self.per_minute:
+            return None
+        return min(self.initial_s * 2.0**recent, self.max_s)
 
 
 @dataclass
 class Child:
-    name: str
+    service: str  # "router" or a service name
+    rig: str | None
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
-    restarts: int = 0
-    next_start: float = 0.0
-    done: bool = False  # finished by itself with status 0 (the plant after --revs)
-    backoff_s: float = field(default=1.0)
+    restarts: list[float] = field(default_factory=list)
+    restart_at: float | None = None
+    done: bool = False  # finished by itself with status 0 (a plant after --revs)
+
+    @property
+    def label(self) -> str:
+        return self.service if self.rig is None else f"{self.service} of rig {self.rig}"
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", *self.argv])
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-
-    def wait(self) -> None:
-        if self.proc is None:
-            return
-        try:
-            self.proc.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop within %g s; killing it", self.name, STOP_TIMEOUT_S)
-            self.proc.kill()
-            self.proc.wait()
+        self.proc = procs.start(self.argv)
+        self.restart_at = None
 
 
-def wait_for_port(endpoint: str, timeout: float) -> bool:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.05)
-    return False
+class Supervisor:
+    """The children of one ``up`` run and what to do when one of them ends."""
 
+    def __init__(self, router: Child, services: list[Child], policy: RestartPolicy) -> None:
+        self.router, self.services, self.policy = router, services, policy
 
-def supervise(children: list[Child], stop: threading.Event, announce: queue.Queue[str]) -> None:
-    """Restart crashed children with back-off until ``stop`` or the plant is done."""
-    while not stop.is_set():
-        with contextlib.suppress(queue.Empty):
-            print(announce.get(timeout=0.1), flush=True)
-        for child in children:
+    @property
+    def children(self) -> list[Child]:
+        return [self.router, *self.services]
+
+    def step(self, now: float) -> int | None:
+        """Restart children that are due, schedule restarts for those that died; an exit code
+        once the run is over (every plant done: 0; a child restarted too often: 1)."""
+        for child in self.children:
             if child.done or child.proc is None:
+                continue
+            if child.restart_at is not None:
+                if now >= child.restart_at:
+                    child.restarts.append(now)
+                    child.start()
+                    log.info("%s restarted (pid %d)", child.label, child.proc.pid)
                 continue
             code = child.proc.poll()
             if code is None:
                 continue
-            if code == 0 and child.name == "plant":
-                log.info("plant finished its revolutions; stopping")
+            if code == 0 and child.service == "plant":
+                log.info("plant finished its revolutions (rig %s)", child.rig)
                 child.done = True
-                stop.set()
-                break
-            now = time.monotonic()
-            if child.next_start == 0.0:
-                child.next_start = now + child.backoff_s
-                log.warning("%s exited with status %s; restarting in %g s", child.name, code,
-                            child.backoff_s)
-            elif now >= child.next_start:
-                child.restarts += 1
-                child.backoff_s = min(2 * child.backoff_s, BACKOFF_MAX_S)
-                child.next_start = 0.0
-                child.start()
+                continue
+            delay = self.policy.delay_s(child.restarts, now)
+            if delay is None:
+                log.error("%s died (%s) after %d restarts within a minute; giving up",
+                          child.label, procs.exit_reason(code), self.policy.per_minute)
+                return 1
+            log.warning("%s died (%s); restarting in %g s", child.label,
+                        procs.exit_reason(code), delay)
+            child.restart_at = now + delay
+        plants = [c for c in self.services if c.service == "plant"]
+        if plants and all(c.done for c in plants):
+            log.info("every plant finished; stopping")
+            return 0
+        return None
+
+    def stop(self) -> None:
+        """Services first (SIGTERM together, 10 s, SIGKILL), then the router."""
+        for group in ([c for c in self.services if c.service == "plant"],
+                      [c for c in self.services if c.service != "plant"], [self.router]):
+            for proc in procs.stop(c.proc for c in group if c.proc is not None):
+                log.warning("pid %d did not stop within %g s; killed", proc.pid,
+                            procs.STOP_TIMEOUT_S)
+
+    def kill(self) -> None:
+        """SIGKILL every child now (a second Ctrl-C)."""
+        for child in self.children:
+            if child.proc is not None and child.proc.poll() is None:
+                procs.kill(child.proc)
 
 
-def wait_alive(session: zenoh.Session, rig: str, services: list[str], stop: threading.Event,
-               timeout: float = 30.0) -> None:
-    """Wait until every one of ``services`` has declared its liveliness token."""
-    deadline = time.monotonic() + timeout
-    missing = set(services)
-    while missing and not stop.is_set() and time.monotonic() < deadline:
-        for reply in session.liveliness().get(keys.alive(rig, "*"), timeout=0.5):
-            if reply.ok is not None:
-                missing.discard(keys.parse_alive(str(reply.ok.key_expr))[1])
-        time.sleep(0.05)
-    if missing:
-        log.warning("not up after %g s: %s; starting the plant anyway", timeout,
-                    ", ".join(sorted(missing)))
+def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]]
+         ) -> tuple[Child, list[Child]]:
+    """The router and one child per (rig, service); ``service_argv[service]`` gets
+    ``--rig <rig>`` appended."""
+    router = Child("router", None, ["router", "--listen", endpoint])
+    services = [Child(name, rig, [*service_argv[name], "--rig", rig])
+                for name in SERVICES for rig in rigs]
+    return router, services
 
 
-def run(endpoint: str, rig: str, service_argv: dict[str, list[str]], stop: threading.Event
-        ) -> int:
-    """Run the router and ``service_argv``'s services until done or stopped."""
-    router = Child("router", ["router", "--listen", endpoint])
-    router.start()
-    if not wait_for_port(endpoint, 15.0):
-        log.error("the router did not come up on %s", endpoint)
-        router.stop()
-        router.wait()
-        return 1
-    print(f"router up: {endpoint} (pid {router.proc.pid if router.proc else '?'})", flush=True)
-    announce: queue.Queue[str] = queue.Queue()
-    children = [Child(name, argv) for name, argv in service_argv.items()]
-    with zenoh.open(client_config(endpoint)) as session:
-        seen: set[str] = set()
-
-        def on_token(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            if sample.kind == zenoh.SampleKind.PUT and key not in seen:
-                seen.add(key)
-                _, service, pid = keys.parse_alive(key)
-                announce.put(f"{service} up: rig {rig} (pid {pid})")
-
-        session.liveliness().declare_subscriber(keys.alive(rig, "*"), on_token, history=True)
-        # the sensor node last, once the others listen, so no one misses revolution 0
-        for child in children:
-            if child.name != "plant":
-                child.start()
-        wait_alive(session, rig, [c.name for c in children if c.name != "plant"], stop)
-        for child in children:
-            if child.name == "plant":
-                child.start()
+def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], *,
+        policy: RestartPolicy = RestartPolicy()) -> int:
+    """Run the router and every rig's services until the plants are done or a signal stops
+    it. Raises :class:`ConfigError` (exit 2) if the router's port is taken."""
+    _, host, port = parse_endpoint(endpoint)
+    if not procs.port_is_free(host, port):
+        raise ConfigError(f"{endpoint}: port {port} is taken (another router or another "
+                          f"program listens there); choose a free one with --router "
+                          f"tcp/{host}:PORT")
+    router, services = plan(endpoint, rigs, service_argv)
+    sup = Supervisor(router, services, policy)
+    with graceful_stop(on_force=sup.kill) as stop:
         try:
-            supervise(children, stop, announce)
+            return _run(sup, endpoint, rigs, stop)
         finally:
-            for child in reversed(children):
-                child.stop()
-            for child in reversed(children):
-                child.wait()
-    router.stop()
-    router.wait()
+            sup.stop()
+
+
+def _run(sup: Supervisor, endpoint: str, rigs: Sequence[str], stop: threading.Event) -> int:
+    router = sup.router
+    router.start()
+    assert router.proc is not None
+    _, host, port = parse_endpoint(endpoint)
+    proc = router.proc
+    if not procs.wait_for_port(host, port, timeout_s=ROUTER_START_S, stop=stop,
+                               alive=lambda: proc.poll() is None):
+        if stop.is_set():
+            return 0
+        log.error("the router did not come up on %s (%s)", endpoint,
+                  "still starting" if proc.poll() is None else procs.exit_reason(proc.returncode))
+        return 1
+    print(f"router up: {endpoint} (pid {proc.pid})", flush=True)
+    announce: queue.Queue[str] = queue.Queue()
+    seen: set[str] = set()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT and key not in seen:
+            seen.add(key)
+            rig, service, pid = keys.parse_alive(key)
+            announce.put(f"{service} up: rig {rig} (pid {pid})")
+
+    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
+                     timeout_s=ROUTER_START_S, stop=stop, log=log) as session:
+        session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
+        # the sensor nodes last, once the others listen, so no one misses revolution 0
+        others = [c for c in sup.services if c.service != "plant"]
+        for child in others:
+            child.start()
+        missing = procs.wait_alive(session, {(str(c.rig), c.service) for c in others},
+                                   timeout_s=SERVICES_START_S, stop=stop)
+        if missing:
+            log.warning("not up after %g s: %s; starting the plants anyway", SERVICES_START_S,
+                        ", ".join(f"{s} of rig {r}" for r, s in sorted(missing)))
+        for child in sup.services:
+            if child.service == "plant":
+                child.start()
+        while not stop.is_set():
+            while not announce.empty():
+                print(announce.get_nowait(), flush=True)
+            code = sup.step(time.monotonic())
+            if code is not None:
+                return code
+            stop.wait(POLL_S)
     return 0
 
 
-def status(endpoint: str, rig: str, timeout: float) -> list[dict[str, object]]:
-    """Live services (rig, service, pid) from their liveliness tokens."""
-    with zenoh.open(client_config(endpoint, connect_timeout_ms=int(timeout * 1000))) as session:
-        replies = session.liveliness().get(keys.alive(rig, "*"), timeout=timeout)
-        found = []
-        for reply in replies:
-            if reply.ok is not None:
-                r, service, pid = keys.parse_alive(str(reply.ok.key_expr))
-                found.append({"rig": r, "service": service, "pid": pid})
-    return sorted(found, key=lambda d: (str(d["rig"]), str(d["service"]), int(str(d["pid"]))))
+def status(endpoint: str, rig: str, *, timeout_s: float, stop: threading.Event | None = None
+           ) -> list[dict[str, Any]]:
+    """Live services (rig, service, pid) from their liveliness tokens, sorted. Raises
+    :class:`~common.connect.RouterUnavailable` when no router answers within ``timeout_s``."""
+    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
+                     timeout_s=timeout_s, stop=stop or threading.Event(), log=log) as session:
+        return [dataclasses.asdict(a) for a in sorted(procs.alive(session, rig,
+                                                                  timeout_s=timeout_s))]
+

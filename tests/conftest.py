@@ -1,14 +1,9 @@
 """Shared fixtures: a real zenoh router on a free loopback port, client sessions, and
-MeshGuard processes started the way a user starts them."""
+MeshGuard processes started the way a user starts them (:mod:`services.procs`)."""
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
 import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
@@ -17,14 +12,10 @@ import pytest
 import zenoh
 
 from common.bus import client_config, router_config
+from services import procs
+from services.procs import ROOT, free_port
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+__all__ = ["ROOT", "Spawn", "free_port", "wait_alive"]
 
 
 @pytest.fixture
@@ -53,22 +44,13 @@ class Spawn:
     def __call__(self, *args: str) -> subprocess.Popen[str]:
         log = open(self.tmp_path / f"proc{len(self.procs)}.log", "w")  # noqa: SIM115
         self.logs.append(log)
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=log, text=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        proc = procs.start(args, stdout=subprocess.PIPE, stderr=log, text=True)
         self.procs.append(proc)
         return proc
 
     def stop_all(self) -> None:
+        procs.stop(self.procs)
         for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
             if proc.stdout:
                 proc.stdout.close()
         self.procs.clear()
@@ -86,12 +68,5 @@ def spawn(tmp_path: Path) -> Iterator[Spawn]:
 def wait_alive(session: zenoh.Session, rig: str, service: str, timeout: float = 30.0) -> None:
     """Block until ``service`` of ``rig`` has declared its liveliness token (it declares it
     after its subscriptions, so from then on it hears everything)."""
-    from common import keys
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        replies = session.liveliness().get(keys.alive(rig, service), timeout=1.0)
-        if any(r.ok is not None for r in replies):
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"{service} of rig {rig} not alive within {timeout} s")
+    if procs.wait_alive(session, {(rig, service)}, timeout_s=timeout):
+        raise AssertionError(f"{service} of rig {rig} not alive within {timeout} s")
