@@ -223,13 +223,24 @@ def test_kill_9_of_up_leaves_no_process(up_run: Callable[..., Up]) -> None:
           f"every child of the killed up gone ({pids})")
 
 
+def check_watchdog(bus: Traffic, t_kill: float, watchdog_revs: int) -> None:
+    """After the controller's death at ``t_kill``: a drive ramped to zero within
+    ``watchdog_revs`` + 1 revolutions of the last commanded one, then commands again."""
+    wd = until(lambda: [d for d in bus.drives_after(t_kill) if d.watchdog], 10,
+               "a watchdog drive")[0]
+    last = max(d.rev for _, d in bus.drives if not d.watchdog and d.rev < wd.rev)
+    assert wd.rev <= last + watchdog_revs + 1
+    assert np.all(wd.forces[:, -1] == 0.0)  # ramped to zero over that revolution
+    until(lambda: [d for d in bus.drives_after(t_kill) if not d.watchdog and d.rev > wd.rev],
+          20, "commands realised again after the controller's restart")
+
+
 def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up]) -> None:
     """During a closed-loop run, kill -9 each service in turn: back within 3 s (liveliness);
     the controller killed → a zero drive within watchdog_revs + 1 revolutions, commands again
     after its restart; the router killed → restarted, data flows within 3 s of its return."""
     up = up_run("--speed", "1")
     router_pid = up.wait_up({"router", *SERVICES})["router"]
-    watchdog_revs = Config().allocator.watchdog_revs
     with zenoh.open(client_config(up.endpoint)) as session:
         bus = Traffic(session, RIG)
         until(lambda: len(bus.drives_after(0)) > 5, 30, "drives flowing")
@@ -245,14 +256,7 @@ def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up]) -> None:
             print(f"{service}: new process {t_new - t_kill:.2f} s, its token "
                   f"{time.monotonic() - t_kill:.2f} s after kill -9")
             if service == "controller":
-                wd = until(lambda: [d for d in bus.drives_after(t_kill) if d.watchdog], 10,
-                           "a watchdog drive")[0]
-                last = max(d.rev for _, d in bus.drives if not d.watchdog and d.rev < wd.rev)
-                assert wd.rev <= last + watchdog_revs + 1
-                assert np.all(wd.forces[:, -1] == 0.0)  # ramped to zero over that revolution
-                until(lambda: [d for d in bus.drives_after(t_kill)
-                               if not d.watchdog and d.rev > wd.rev], 20,
-                      "commands realised again after the controller's restart")
+                check_watchdog(bus, t_kill, Config().allocator.watchdog_revs)
 
         os.kill(router_pid, signal.SIGKILL)
         t_kill = time.monotonic()
