@@ -92,8 +92,10 @@ def open_client(conf_factory: Callable[[int], zenoh.Config], endpoint: str, *,
     ``conf_factory(connect_timeout_ms)`` builds the client config for one attempt (e.g.
     ``lambda ms: bus.client_config(endpoint, connect_timeout_ms=ms)``). Logs "waiting for
     router at …" once if the first attempt fails. Raises :class:`ConnectInterrupted` when
-    ``stop`` is set, :class:`RouterUnavailable` after ``timeout_s``.
+    ``stop`` is set, :class:`RouterUnavailable` after ``timeout_s``, :class:`EndpointError`
+    for a malformed ``endpoint``.
     """
+    parse_endpoint(endpoint)
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     waiting = False
     while True:

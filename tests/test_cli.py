@@ -54,12 +54,33 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     (["sim", "--noise", "-1"], "sensors.noise_rms_m_per_s2 = -1.0: allowed range"),
     (["sim", "--config", "/nonexistent.toml"], "cannot read config file"),
     (["echo", "sensor/accel", "--rig", "Bad!"], "rig id 'Bad!'"),
+    (["status", "--router", "garbage"], "endpoint 'garbage': expected PROTOCOL/HOST:PORT"),
+    (["echo", "sensor/accel", "--router", "tcp/127.0.0.1"], "missing :PORT"),
+    (["run", "plant", "--router", "tcp/127.0.0.1:99999"], "port '99999' is not in 1–65535"),
+    (["router", "--listen", "udp/127.0.0.1:7447"], "PROTOCOL one of tcp, tls"),
+    (["up", "--router", "tcp/no host:7447"], "'no host' is not a host name"),
+    (["status", "--timeout", "-1"], "'-1': must be a finite number of seconds > 0"),
+    (["echo", "sensor/accel", "--timeout", "-3"], "must be a finite number of seconds > 0"),
+    (["alerts", "--history", "--timeout", "0"], "must be a finite number of seconds > 0"),
+    (["sim", "--out", "/missing/dir/x.npz"], "--out /missing/dir/x.npz: no directory"),
+    (["up", "--rigs", "0"], "--rigs 0: must be ≥ 1"),
+    (["up", "--rigs", "2", "--rig", "bench"], "not with --rig"),
 ])
 def test_bad_input_exits_2_with_a_message(args: list[str], message: str) -> None:
     proc = run_cli(*args)
     assert proc.returncode == 2
     assert message in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert "Traceback" not in proc.stderr and ".rs:" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()[-1]) < 300  # one line says it
+
+
+def test_a_bad_endpoint_in_the_config_file_exits_2(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('[bus]\nrouter_endpoint = "tcp/127.0.0.1"\n')
+    for args in (["up"], ["status"]):
+        proc = run_cli(*args, "--config", str(path), timeout=30)
+        assert proc.returncode == 2, proc.stderr
+        assert "missing :PORT" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_echo_prints_json_lines(router: str, spawn: Spawn) -> None:

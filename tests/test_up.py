@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from services import procs
+from services.up import RestartPolicy
 from tests.conftest import ROOT, free_port
 
 SERVICES = {"router", "plant", "allocator", "controller", "monitor"}
@@ -95,3 +97,52 @@ def test_status_without_a_router_says_so() -> None:
                           text=True, timeout=30)
     assert proc.returncode == 1
     assert "no router at" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_restart_policy_backs_off_exponentially_and_gives_up() -> None:
+    policy = RestartPolicy(initial_s=0.25, max_s=2.0, per_minute=6)
+    restarts: list[float] = []
+    delays = []
+    for now in (100.0, 101.0, 102.0, 103.0, 104.0, 105.0):
+        delays.append(policy.delay_s(restarts, now))
+        restarts.append(now)
+    assert delays == [0.25, 0.5, 1.0, 2.0, 2.0, 2.0]
+    assert policy.delay_s(restarts, 106.0) is None  # 6 restarts in the last minute
+    assert policy.delay_s(restarts, 200.0) == 0.25  # a minute later: the count starts over
+    assert policy.delay_s(restarts, 164.5) == 0.5  # only the restart at 105 s still counts
+
+
+def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None:
+    """``up --rigs 2``: one router, a plant/allocator/controller/monitor set per rig, listed by
+    ``status``; ``alerts --rig '*'`` prints the alerts of both."""
+    router = f"tcp/127.0.0.1:{free_port()}"
+    up = procs.start(["up", "--router", router, "--config", config(tmp_path), "--rigs", "2",
+                      "--speed", "1", "--scenario", "cracked", "--fault-onset-rev", "40"],
+                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    follower = None
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + 120
+        while sum(" up: rig " in line for line in lines) < 8 and time.monotonic() < deadline:
+            line = up.stdout.readline() if up.stdout else ""
+            if line:
+                lines.append(line.strip())
+        follower = procs.start(["alerts", "--router", router, "--rig", "*"],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        status = subprocess.run(meshguard("status", "--router", router, "--json"), cwd=ROOT,
+                                capture_output=True, text=True, timeout=30)
+        assert status.returncode == 0, status.stderr
+        rows = {(r["rig"], r["service"]) for r in json.loads(status.stdout)}
+        assert rows == {(rig, s) for rig in ("rig1", "rig2") for s in SERVICES - {"router"}}
+        seen: set[str] = set()
+        deadline = time.monotonic() + 90
+        while seen != {"rig1", "rig2"} and time.monotonic() < deadline:
+            line = follower.stdout.readline() if follower.stdout else ""
+            if m := re.match(r"\[(rig\d) rev \d+\] ALARM tooth_fault", line):
+                seen.add(m.group(1))
+        assert seen == {"rig1", "rig2"}
+    finally:
+        procs.stop([p for p in (follower, up) if p is not None], timeout_s=30)
+        for p in (follower, up):
+            if p is not None and p.stdout:
+                p.stdout.close()
