@@ -36,6 +36,7 @@ bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(PY) bench/plant_speed.py
 	$(PY) bench/monitor_speed.py
 	$(BENCH_VENV)/bin/python bench/tfd_speed.py
+	$(PY) bench/control_micro.py --quick
 	$(PY) bench/control_loop.py --quick
 
 clean:
