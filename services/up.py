@@ -6,7 +6,8 @@ passed through; every rig gets a plant, an allocator, a controller and a monitor
 one router. What a user can rely on:
 
 - A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
-  not start, and a program that is not a router on the port cannot make it hang.
+  not start, and a program that is not a router on the port cannot make it hang. A port
+  taken while a dead router waits for its restart ends the run (exit 1).
 - Every child, the router included, is restarted when it dies, after an exponential back-off
   (:class:`RestartPolicy`); the reason (exit status or signal) is logged. A child that dies
   more than ``per_minute`` times in a minute ends the run (exit 1). The services reconnect to
@@ -36,7 +37,7 @@ import zenoh
 from common import keys
 from common.bus import client_config
 from common.config import ConfigError
-from common.connect import open_client, parse_endpoint
+from common.connect import EndpointError, open_client, parse_endpoint
 from services import procs
 from services.runtime import graceful_stop
 
@@ -88,8 +89,10 @@ class Child:
 class Supervisor:
     """The children of one ``up`` run and what to do when one of them ends."""
 
-    def __init__(self, router: Child, services: list[Child], policy: RestartPolicy) -> None:
+    def __init__(self, router: Child, services: list[Child], policy: RestartPolicy,
+                 port: tuple[str, int]) -> None:
         self.router, self.services, self.policy = router, services, policy
+        self.port = port  # (host, port) the router listens on
 
     @property
     def children(self) -> list[Child]:
@@ -103,6 +106,10 @@ class Supervisor:
                 continue
             if child.restart_at is not None:
                 if now >= child.restart_at:
+                    if child is self.router and not procs.port_is_free(*self.port):
+                        log.error("port %d was taken while the router was down; stopping "
+                                  "rather than joining a foreign bus", self.port[1])
+                        return 1
                     child.restarts.append(now)
                     child.start()
                     log.info("%s restarted (pid %d)", child.label, child.proc.pid)
@@ -157,13 +164,16 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
         policy: RestartPolicy = RestartPolicy()) -> int:
     """Run the router and every rig's services until the plants are done or a signal stops
     it. Raises :class:`ConfigError` (exit 2) if the router's port is taken."""
-    _, host, port = parse_endpoint(endpoint)
+    try:
+        _, host, port = parse_endpoint(endpoint)
+    except EndpointError as exc:
+        raise ConfigError(str(exc)) from None
     if not procs.port_is_free(host, port):
         raise ConfigError(f"{endpoint}: port {port} is taken (another router or another "
                           f"program listens there); choose a free one with --router "
                           f"tcp/{host}:PORT")
     router, services = plan(endpoint, rigs, service_argv)
-    sup = Supervisor(router, services, policy)
+    sup = Supervisor(router, services, policy, (host, port))
     with graceful_stop(on_force=sup.kill) as stop:
         try:
             return _run(sup, endpoint, rigs, stop)
@@ -175,7 +185,7 @@ def _run(sup: Supervisor, endpoint: str, rigs: Sequence[str], stop: threading.Ev
     router = sup.router
     router.start()
     assert router.proc is not None
-    _, host, port = parse_endpoint(endpoint)
+    host, port = sup.port
     proc = router.proc
     if not procs.wait_for_port(host, port, timeout_s=ROUTER_START_S, stop=stop,
                                alive=lambda: proc.poll() is None):

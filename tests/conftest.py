@@ -3,6 +3,7 @@ MeshGuard processes started the way a user starts them (:mod:`services.procs`)."
 
 from __future__ import annotations
 
+import os
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +16,7 @@ from common.bus import client_config, router_config
 from services import procs
 from services.procs import ROOT, free_port
 
-__all__ = ["ROOT", "Spawn", "free_port", "wait_alive"]
+__all__ = ["ROOT", "Spawn", "free_port", "gone", "up_config", "wait_alive"]
 
 
 @pytest.fixture
@@ -70,3 +71,19 @@ def wait_alive(session: zenoh.Session, rig: str, service: str, timeout: float = 
     after its subscriptions, so from then on it hears everything)."""
     if procs.wait_alive(session, {(rig, service)}, timeout_s=timeout):
         raise AssertionError(f"{service} of rig {rig} not alive within {timeout} s")
+
+
+def gone(pid: int) -> bool:
+    """Whether no process ``pid`` exists (a zombie still counts as existing)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def up_config(tmp_path: Path) -> str:
+    """A config file for ``meshguard up`` keeping the monitor's store in ``tmp_path``."""
+    path = tmp_path / "up.toml"
+    path.write_text(f'[monitor]\ndata_dir = "{tmp_path / "data"}"\n')
+    return str(path)

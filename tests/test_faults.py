@@ -3,11 +3,13 @@ no router, ``kill -9`` of ``meshguard up``, of each service and of the router un
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,7 +25,7 @@ from common.bus import client_config
 from common.config import Config
 from common.messages import ActuatorDrive, SampleBlock, decode
 from services import procs
-from tests.conftest import ROOT, free_port
+from tests.conftest import ROOT, free_port, gone, up_config
 
 T = TypeVar("T")
 RIG = "rig1"
@@ -49,25 +51,16 @@ def until(fn: Callable[[], T | None], timeout_s: float, what: str) -> T:
         time.sleep(0.02)  # a poll interval, not synchronisation: the condition decides
 
 
-def gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
 class Up:
     """``meshguard up`` in the background, its stdout lines collected by a thread."""
 
     def __init__(self, tmp_path: Path, *args: str) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        cfg = tmp_path / "up.toml"
-        cfg.write_text(f'[monitor]\ndata_dir = "{tmp_path / "data"}"\n')
         self.log = tmp_path / "up.log"
         with open(self.log, "w") as log:
-            self.proc = procs.start(["up", "--router", self.endpoint, "--config", str(cfg),
-                                     *args], stdout=subprocess.PIPE, stderr=log, text=True)
+            self.proc = procs.start(["up", "--router", self.endpoint, "--config",
+                                     up_config(tmp_path), *args],
+                                    stdout=subprocess.PIPE, stderr=log, text=True)
         self.lines: list[str] = []
         self.seen_restarts: set[int] = set()
         threading.Thread(target=self._read, daemon=True).start()
@@ -106,6 +99,9 @@ class Up:
 
     def close(self) -> None:
         procs.stop([self.proc], timeout_s=30.0)
+        for pid in self.pids().values():  # children left behind (the bug a test caught)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         if self.proc.stdout:
             self.proc.stdout.close()
 
@@ -275,3 +271,29 @@ def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up]) -> None:
     log = up.log.read_text()
     assert "controller of rig rig1 died (killed by SIGKILL); restarting" in log
     assert "router died (killed by SIGKILL); restarting" in log
+
+
+def test_a_second_ctrl_c_forces() -> None:
+    """The first SIGINT asks for a graceful stop; a second one runs the force action (``up``:
+    SIGKILL every child) and exits 130 at once."""
+    script = ("import time\n"
+              "from services.runtime import graceful_stop\n"
+              "with graceful_stop(on_force=lambda: print('forced', flush=True)) as stop:\n"
+              "    print('running', flush=True)\n"
+              "    stop.wait()\n"
+              "    print('stopping', flush=True)\n"
+              "    time.sleep(60)  # a slow shutdown\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout is not None
+    try:
+        assert proc.stdout.readline().strip() == "running"
+        proc.send_signal(signal.SIGINT)
+        assert proc.stdout.readline().strip() == "stopping"
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 130
+        assert proc.stdout.read().strip() == "forced"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import subprocess
@@ -13,7 +12,8 @@ from pathlib import Path
 
 from services import procs
 from services.up import RestartPolicy
-from tests.conftest import ROOT, free_port
+from tests.conftest import ROOT, free_port, gone
+from tests.conftest import up_config as config
 
 SERVICES = {"router", "plant", "allocator", "controller", "monitor"}
 
@@ -30,20 +30,6 @@ def pids_from(lines: list[str]) -> dict[str, int]:
         if m:
             found[m.group(1)] = int(m.group(2))
     return found
-
-
-def gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
-def config(tmp_path: Path) -> str:
-    path = tmp_path / "up.toml"
-    path.write_text(f'[monitor]\ndata_dir = "{tmp_path / "data"}"\n')
-    return str(path)
 
 
 def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
