@@ -26,6 +26,7 @@ import zenoh
 
 PROTOCOLS = ("tcp", "tls")
 ATTEMPT_MS = 500  # one zenoh.open attempt: how long Ctrl-C may go unnoticed
+WAIT_S = 10.0  # how long a client waits for its router unless told otherwise
 _HOST = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?)$")
 _RUST_PATH = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
@@ -91,7 +92,8 @@ def open_client(conf_factory: Callable[[int], zenoh.Config], endpoint: str, *,
 
     ``conf_factory(connect_timeout_ms)`` builds the client config for one attempt (e.g.
     ``lambda ms: bus.client_config(endpoint, connect_timeout_ms=ms)``). Logs "waiting for
-    router at …" once if the first attempt fails. Raises :class:`ConnectInterrupted` when
+    router at …" once if the first attempt fails (a warning: command-line tools without
+    logging set-up print it too). Raises :class:`ConnectInterrupted` when
     ``stop`` is set, :class:`RouterUnavailable` after ``timeout_s``, :class:`EndpointError`
     for a malformed ``endpoint``.
     """
@@ -117,5 +119,5 @@ def open_client(conf_factory: Callable[[int], zenoh.Config], endpoint: str, *,
         if not waiting:
             waiting = True
             limit = "" if timeout_s is None else f" (up to {timeout_s:g} s)"
-            log.info("waiting for router at %s%s; Ctrl-C to stop", endpoint, limit)
+            log.warning("waiting for router at %s%s; Ctrl-C to stop", endpoint, limit)
             log.debug("zenoh: %s", reason)

@@ -18,9 +18,9 @@ from contextlib import contextmanager
 from types import FrameType
 
 from common.bus import client_config
-from common.connect import ConnectInterrupted, RouterUnavailable, open_client
+from common.connect import WAIT_S, ConnectInterrupted, RouterUnavailable, open_client
 
-ROUTER_WAIT_S = 10.0  # how long a service started by hand waits for its router
+ROUTER_WAIT_S = WAIT_S  # how long a service started by hand waits for its router
 
 
 def setup_logging(service: str, level: str = "INFO") -> logging.Logger:

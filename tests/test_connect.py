@@ -78,7 +78,7 @@ def conf(ep: str) -> Callable[[int], zenoh.Config]:
 def test_open_client_gives_up_after_its_timeout(caplog: pytest.LogCaptureFixture) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     t0 = time.monotonic()
-    with caplog.at_level(logging.INFO), pytest.raises(RouterUnavailable, match=f"no router at "
+    with caplog.at_level(logging.WARNING), pytest.raises(RouterUnavailable, match=f"no router at "
                                                       f"{ep} after 1.2 s"):
         open_client(conf(ep), ep, timeout_s=1.2, stop=threading.Event(), log=log)
     assert 1.2 <= time.monotonic() - t0 < 10

@@ -172,6 +172,7 @@ def test_clients_without_a_router_say_so_and_exit() -> None:
     try:
         status = run_cli("status", "--router", endpoint, "--timeout", "1", timeout=15)
         assert status.returncode == 1
+        assert f"waiting for router at {endpoint} (up to 1 s)" in status.stderr
         assert f"no router at {endpoint} after 1 s" in status.stderr
         _, err = service.communicate(timeout=30)  # it waits 10 s (runtime.ROUTER_WAIT_S)
     finally:
