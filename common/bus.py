@@ -10,7 +10,6 @@ reason at most once per ``LOG_INTERVAL_S``.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import queue
@@ -33,33 +32,11 @@ from .messages import (
     decode_any,
 )
 from .revolution import AssemblerState, Revolution, feed
+from .zenoh_config import client_config, router_config  # noqa: F401 (re-exported)
 
 log = logging.getLogger("meshguard.bus")
 M = TypeVar("M", bound=Message)
 LOG_INTERVAL_S = 10.0
-_SCOUTING_OFF = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-
-
-def client_config(endpoint: str, *, user: str | None = None, password: str | None = None,
-                  connect_timeout_ms: int = -1) -> zenoh.Config:
-    """A client of the router at ``endpoint`` that waits for it (``connect_timeout_ms = -1``:
-    forever) and reconnects after losing it (ZENOH_NOTES.md)."""
-    conf: dict[str, Any] = {
-        "mode": "client",
-        "connect": {"endpoints": [endpoint], "timeout_ms": connect_timeout_ms,
-                    "retry": {"period_init_ms": 250, "period_max_ms": 1000,
-                              "period_increase_factor": 2}},
-        "scouting": _SCOUTING_OFF,
-    }
-    if user is not None:
-        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password or ""}}}
-    return zenoh.Config.from_json5(json.dumps(conf))
-
-
-def router_config(listen: str) -> zenoh.Config:
-    """A router session listening on ``listen`` (a Python session in router mode is a router)."""
-    return zenoh.Config.from_json5(json.dumps(
-        {"mode": "router", "listen": {"endpoints": [listen]}, "scouting": _SCOUTING_OFF}))
 
 
 @dataclass

@@ -20,6 +20,7 @@ from typing import Any
 
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
+from services import credentials_cmd, router
 
 EXAMPLES = """\
 examples:
@@ -83,12 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "secondary_force, sensors, fs, samples_per_rev")
     sim.add_argument("--json", action="store_true", help="print the summary as JSON")
 
-    router = sub.add_parser(
-        "router", help="run the zenoh router (a Python router session)",
-        description="Run the zenoh router every MeshGuard service connects to as a client "
-                    "(zenoh's router is a Python session in router mode; no zenohd needed).")
-    router.add_argument("--listen", default="tcp/127.0.0.1:7447",
-                        help="endpoint to listen on (tcp/127.0.0.1:7447)")
+    router.register(sub)
+    credentials_cmd.register(sub)
 
     run = sub.add_parser("run", help="run one service as this process",
                          description="Run one MeshGuard service; it connects to the router "
@@ -232,14 +229,6 @@ def _with_stop(fn: Callable[[Any], int]) -> int:
         return fn(stop)
 
 
-def cmd_router(args: argparse.Namespace) -> int:
-    from services import router
-    from services.runtime import setup_logging
-
-    setup_logging("router")
-    return _with_stop(lambda stop: router.run(args.listen, stop))
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     from services.runtime import setup_logging
 
@@ -353,7 +342,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
 
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
-    "sim": cmd_sim, "router": cmd_router, "run": cmd_run, "echo": cmd_echo, "up": cmd_up,
+    "sim": cmd_sim, "run": cmd_run, "echo": cmd_echo, "up": cmd_up,
     "status": cmd_status, "alerts": cmd_alerts,
 }
 
@@ -361,7 +350,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        return (getattr(args, "handler", None) or COMMANDS[args.command])(args)
     except ConfigError as exc:
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,79 @@
+"""``meshguard credentials``: make the credential directory the router and every service read
+their identity from (common/credentials.py), and the ``--credentials DIR`` option of the
+commands that connect to the router."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from common import credentials
+from common.config import ConfigError
+
+DESCRIPTION = """\
+Make a fresh credential set in DIR (mode 0700, files 0600): a random password for each
+identity the router's access control knows (sensor, allocator, controller, monitor, viewer,
+mesh) in DIR/<identity>.json, and the router's user:password dictionary DIR/router-users.txt.
+With --tls also a throw-away CA (DIR/ca.pem, DIR/ca-key.pem) and, signed by it, the router's
+certificate (valid for each --tls-host) and one client certificate per identity, made with
+openssl. Copy to each host only the files its services need (docs/deploy.md); keep
+ca-key.pem on no host."""
+
+EPILOG = """\
+examples:
+  meshguard credentials init ./creds
+  meshguard credentials init /etc/meshguard/credentials --tls --tls-host bench-pc \\
+      --tls-host 192.168.1.10
+  meshguard router --credentials ./creds &
+  meshguard echo sensor/accel --credentials ./creds --count 3
+"""
+
+
+def add_option(parser: argparse.ArgumentParser) -> None:
+    """``--credentials DIR`` on a command that connects to the router."""
+    parser.add_argument(
+        "--credentials", metavar="DIR", type=Path,
+        help="credential directory with this command's identity file (default: "
+             f"${credentials.DIRECTORY_ENV} or {credentials.DEFAULT_DIRECTORY}, the set "
+             "`meshguard up` makes for its run; `meshguard credentials init DIR` makes one)")
+
+
+def directory(args: argparse.Namespace) -> Path:
+    """The credential directory ``args`` names, or the default one."""
+    given = getattr(args, "credentials", None)
+    return Path(given) if given is not None else credentials.default_directory()
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the ``credentials`` subcommand to the ``meshguard`` parser."""
+    p = sub.add_parser("credentials", help="make the credentials the router and services use",
+                       description="Manage MeshGuard's credential directories.")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    init = actions.add_parser("init", help="make a fresh credential set in DIR",
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    init.add_argument("dir", metavar="DIR", type=Path, help="directory to create or fill")
+    init.add_argument("--tls", action="store_true",
+                      help="also a throw-away CA and certificates for tls/ endpoints (openssl)")
+    init.add_argument("--tls-host", metavar="NAME", action="append",
+                      help="a host name or IP address clients use to reach the router; "
+                           "repeatable (default: localhost and 127.0.0.1)")
+    init.add_argument("--force", action="store_true", help="replace an existing set")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``meshguard credentials init``: exit 0, or 2 with one line on stderr."""
+    hosts = args.tls_host or ["localhost", "127.0.0.1"]
+    if args.tls_host and not args.tls:
+        print("meshguard credentials: error: --tls-host needs --tls", file=sys.stderr)
+        return 2
+    try:
+        made = credentials.init(args.dir, tls=args.tls, hosts=hosts, force=args.force)
+    except ConfigError as exc:
+        print(f"meshguard credentials: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(made)} files to {args.dir}: "
+          + ", ".join(sorted(p.name for p in made)))
+    return 0
