@@ -1,0 +1,104 @@
+"""TLS with mutual authentication: a throw-away CA and certificates made by ``openssl``
+(``meshguard credentials init --tls``), a router on ``tls/127.0.0.1:PORT``, real clients."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from collections.abc import Iterator
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import credentials, keys
+from common.zenoh_config import Tls, client_config
+from tests.conftest import free_port
+from tests.test_access_control import POLICY, RIG, Bus, Heard, forged_reaches, put_until_heard
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
+                                reason="openssl is not installed: no throw-away certificates")
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    directory = tmp_path_factory.mktemp("tls") / "creds"
+    credentials.init(directory, tls=True)
+    return directory
+
+
+@pytest.fixture
+def bus(creds: Path) -> Iterator[Bus]:
+    with ExitStack() as stack:
+        yield Bus(creds, stack)
+
+
+@pytest.fixture
+def tls_endpoint(bus: Bus) -> str:
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    bus.router([endpoint])
+    return endpoint
+
+
+def test_init_makes_a_ca_and_certificates_it_signed(creds: Path) -> None:
+    names = [f"{i}-cert.pem" for i in ("router", *credentials.CLIENT_IDENTITIES)]
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(creds / credentials.CA_FILE),
+                             *(str(creds / n) for n in names)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    text = subprocess.run(["openssl", "x509", "-noout", "-subject", "-ext", "subjectAltName",
+                           "-in", str(creds / "router-cert.pem")], capture_output=True,
+                          text=True, check=True).stdout
+    assert "CN = router" in text and "DNS:localhost" in text and "IP Address:127.0.0.1" in text
+    entry = json.loads((creds / "allocator.json").read_text())
+    assert entry["certificate"] == "allocator-cert.pem"
+    assert all((creds / n).stat().st_mode & 0o777 == 0o600 for n in names)
+
+
+def test_round_trip_over_tls(bus: Bus, tls_endpoint: str) -> None:
+    heard = Heard()
+    bus.open("sensor", tls_endpoint).declare_subscriber(keys.topic(RIG, "actuator/drive"),
+                                                        heard)
+    put_until_heard(bus.open("allocator", tls_endpoint), keys.topic(RIG, "actuator/drive"),
+                    heard, b"drive")
+
+
+def test_access_control_holds_over_tls(bus: Bus, tls_endpoint: str) -> None:
+    assert not forged_reaches(bus, keys.topic(RIG, "control/command"), forger="viewer",
+                              legit="controller", receiver="allocator",
+                              forger_at=tls_endpoint, receiver_at=tls_endpoint)
+
+
+def test_no_session_without_a_certificate_from_the_ca(creds: Path, tls_endpoint: str,
+                                                      tmp_path: Path) -> None:
+    viewer = credentials.load_identity(creds, "viewer")
+    ca = creds / credentials.CA_FILE
+    other = tmp_path / "other"
+    credentials.init(other, tls=True)  # another CA: its certificates mean nothing here
+    attempts = {
+        "no client certificate": Tls(root_ca=ca),
+        "a certificate of another CA": Tls(root_ca=ca, certificate=other / "viewer-cert.pem",
+                                           private_key=other / "viewer-key.pem", mutual=True),
+        "not trusting the router's CA": Tls(root_ca=other / credentials.CA_FILE,
+                                            certificate=creds / "viewer-cert.pem",
+                                            private_key=creds / "viewer-key.pem", mutual=True),
+    }
+    for why, tls in attempts.items():
+        conf = client_config(tls_endpoint, user=viewer.user, password=viewer.password, tls=tls,
+                             connect_timeout_ms=2000)
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(conf)
+            pytest.fail(f"connected with {why}")
+    # the positive control: the same client with its own certificate connects
+    zenoh.open(credentials.client_config_for(creds, "viewer", tls_endpoint,
+                                             connect_timeout_ms=5000)).close()
+
+
+def test_a_tls_endpoint_needs_the_certificate_files(creds: Path, tmp_path: Path) -> None:
+    plain = tmp_path / "plain"
+    credentials.init(plain)
+    with pytest.raises(credentials.CredentialsError, match="names no certificate"):
+        credentials.client_config_for(plain, "echo", "tls/127.0.0.1:7447")
+    with pytest.raises(credentials.CredentialsError, match=str(plain / "ca.pem")):
+        credentials.router_config_for(plain, config_file=POLICY, listen=["tls/127.0.0.1:7447"])
