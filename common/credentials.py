@@ -14,7 +14,9 @@ identity       may (ARCHITECTURE.md)
 ``monitor``    put ``monitor/**``, answer ``monitor/alerts/history``; hear ``sensor/accel``,
                ``control/state``
 ``viewer``     hear and ask everything under ``meshguard/**``, put nothing (dashboards,
-               ``echo``, ``alerts``, ``status``, ``record``, exporter, notifier, ``up``'s watch)
+               ``echo``, ``alerts``, ``status``, ``record``, exporter, notifier, ``up``'s watch);
+               the read-only services declare their own ``alive/<service>/*`` token and
+               answer their own ``health/<service>`` key
 ``mesh``       another MeshGuard router (a router-to-router link)
 =============  ===========================================================================
 
@@ -56,7 +58,7 @@ SERVICE_IDENTITY = {
     "plant": "sensor", "daq": "sensor",
     "allocator": "allocator", "controller": "controller", "monitor": "monitor",
     **{tool: "viewer" for tool in ("dashboard", "echo", "alerts", "status", "record",
-                                   "exporter", "notifier", "up", "viewer")},
+                                   "exporter", "notifier", "notify", "up", "viewer")},
     "router": "mesh", "mesh": "mesh",
 }
 USERS_FILE = "router-users.txt"

@@ -207,7 +207,8 @@ def test_each_service_declares_only_its_own_liveliness_token(bus: Bus, endpoint:
         tokens.append(session.liveliness().declare_token(key))
         flush(session)
     services = {"plant": "sensor", "daq": "sensor", "allocator": "allocator",
-                "controller": "controller", "monitor": "monitor"}
+                "controller": "controller", "monitor": "monitor", "dashboard": "viewer",
+                "exporter": "viewer"}
     legit = set()
     for pid, (service, identity) in enumerate(services.items(), start=100):
         tokens.append(bus.open(identity, endpoint).liveliness().declare_token(
@@ -231,6 +232,7 @@ def answers(session: zenoh.Session, selector: str) -> list[bytes]:
     ("monitor/alerts/history", "monitor", "controller"),
     ("health/allocator", "allocator", "controller"),
     ("health/monitor", "monitor", "viewer"),
+    ("health/dashboard", "viewer", "sensor"),
     ("sensor/info", "sensor", "allocator"),
 ])
 def test_only_the_owner_answers_a_query(bus: Bus, endpoint: str, topic: str, owner: str,
