@@ -102,3 +102,18 @@ def test_a_tls_endpoint_needs_the_certificate_files(creds: Path, tmp_path: Path)
         credentials.client_config_for(plain, "echo", "tls/127.0.0.1:7447")
     with pytest.raises(credentials.CredentialsError, match=str(plain / "ca.pem")):
         credentials.router_config_for(plain, config_file=POLICY, listen=["tls/127.0.0.1:7447"])
+
+
+def test_a_router_reached_by_a_name_outside_its_certificate_is_refused(tmp_path: Path) -> None:
+    """The router's certificate names the hosts clients reach it by (``--tls-host``); any
+    other name is refused, the listed one accepted."""
+    creds = tmp_path / "creds"
+    credentials.init(creds, tls=True, hosts=["localhost"])
+    port = free_port()
+    with ExitStack() as stack:
+        Bus(creds, stack).router([f"tls/127.0.0.1:{port}"])
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(credentials.client_config_for(creds, "viewer", f"tls/127.0.0.1:{port}",
+                                                     connect_timeout_ms=2000))
+        zenoh.open(credentials.client_config_for(creds, "viewer", f"tls/localhost:{port}",
+                                                 connect_timeout_ms=5000)).close()
