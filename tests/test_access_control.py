@@ -71,12 +71,24 @@ class Bus:
                                              connect_timeout_ms=int(TIMEOUT_S * 1000))
         return self.stack.enter_context(zenoh.open(conf))
 
-    def router(self, listen: list[str], connect: tuple[str, ...] = (), *, acl: bool = True
-               ) -> None:
+    def router(self, listen: list[str], connect: tuple[str, ...] = (), *,
+               policy: str = "shipped") -> None:
+        """A router with the shipped policy; ``policy="told"``: every client is also told of
+        every subscriber (so a forger's client really sends and only the router's ingress
+        rule stops it, as with a client that ignores zenoh's write-side filtering);
+        ``policy="off"``: the planted bug, access control off."""
         conf = credentials.router_config_for(self.creds, config_file=POLICY, listen=listen,
                                              connect=connect)
-        if not acl:  # the planted bug: authentication on, access control off
+        if policy == "off":
             conf.insert_json5("access_control/enabled", "false")
+        elif policy == "told":
+            acl = json.loads(conf.get_json("access_control"))
+            acl["rules"].append({"id": "told", "permission": "allow", "flows": ["egress"],
+                                 "messages": ["declare_subscriber"],
+                                 "key_exprs": ["meshguard/**"]})
+            for entry in acl["policies"]:
+                entry["rules"].append("told")
+            conf.insert_json5("access_control", json.dumps(acl))
         self.stack.enter_context(zenoh.open(conf))
 
 
@@ -94,38 +106,55 @@ def endpoint(bus: Bus) -> str:
     return ep
 
 
+@pytest.fixture(params=["shipped", "told"])
+def either_endpoint(bus: Bus, request: pytest.FixtureRequest) -> str:
+    """A router with the shipped policy, or with every client told of every subscriber."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    bus.router([ep], policy=request.param)
+    return ep
+
+
+def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher declared as the services declare theirs (common/bus.py, control QoS)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     priority=zenoh.Priority.REAL_TIME, express=True,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
 def flush(session: zenoh.Session) -> None:
     """A round trip through the router on ``session``'s link: once it returns, the router has
     handled (routed or denied) everything ``session`` sent before."""
     list(session.liveliness().get(keys.alive(RIG), timeout=TIMEOUT_S))
 
 
-def put_until_heard(session: zenoh.Session, key: str, heard: Heard, tag: bytes) -> None:
+def put_until_heard(publisher: zenoh.Publisher, heard: Heard, tag: bytes) -> None:
     """Put numbered ``tag`` payloads until ``heard`` has one (the subscription has reached the
-    publisher's router); fail after the timeout."""
+    publisher); fail after the timeout."""
     deadline = time.monotonic() + TIMEOUT_S
     n = 0
     while time.monotonic() < deadline:
-        session.put(key, tag + b"-%d" % n)
+        publisher.put(tag + b"-%d" % n)
         n += 1
         if heard.wait(lambda got: any(p.startswith(tag) for p in got), timeout=0.1):
             return
-    raise AssertionError(f"the legitimate put on {key} never arrived (positive control)")
+    raise AssertionError(f"the legitimate put on {publisher.key_expr} never arrived "
+                         f"(positive control)")
 
 
 def forged_reaches(bus: Bus, key: str, *, forger: str, legit: str, receiver: str,
                    forger_at: str, receiver_at: str) -> bool:
     """Whether ``forger``'s put on ``key`` reaches a ``receiver`` subscriber, while ``legit``'s
     put on it does (asserted): ``forger`` and ``legit`` connect at ``forger_at``, the receiver
-    at ``receiver_at``."""
+    at ``receiver_at``. As in a real start-up, the publisher and the forger are up before the
+    subscriber."""
+    publisher = control_publisher(bus.open(legit, forger_at), key)
+    forging = bus.open(forger, forger_at)
     heard = Heard()
     subscriber = bus.open(receiver, receiver_at).declare_subscriber(key, heard)
-    owner = bus.open(legit, forger_at)
-    put_until_heard(owner, key, heard, b"legit-before")
-    forging = bus.open(forger, forger_at)
+    put_until_heard(publisher, heard, b"legit-before")
     forging.put(key, b"forged")
     flush(forging)
-    owner.put(key, b"legit-after")
+    publisher.put(b"legit-after")
     assert heard.wait(lambda got: b"legit-after" in got), f"legit put on {key} lost"
     subscriber.undeclare()
     return b"forged" in heard.payloads
@@ -148,31 +177,33 @@ FORGERIES = [
 
 
 @pytest.mark.parametrize(("topic", "forger", "legit", "receiver"), FORGERIES)
-def test_a_forbidden_put_never_reaches_the_receiver(bus: Bus, endpoint: str, topic: str,
-                                                    forger: str, legit: str, receiver: str
-                                                    ) -> None:
+def test_a_forbidden_put_never_reaches_the_receiver(bus: Bus, either_endpoint: str,
+                                                    topic: str, forger: str, legit: str,
+                                                    receiver: str) -> None:
     assert not forged_reaches(bus, keys.topic(RIG, topic), forger=forger, legit=legit,
-                              receiver=receiver, forger_at=endpoint, receiver_at=endpoint)
+                              receiver=receiver, forger_at=either_endpoint,
+                              receiver_at=either_endpoint)
 
 
 def test_the_check_sees_a_forgery_when_access_control_is_off(bus: Bus) -> None:
     """The planted bug: the same router with access control off lets the forgery through, so
     the denial tests above cannot pass vacuously."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    bus.router([ep], acl=False)
+    bus.router([ep], policy="off")
     assert forged_reaches(bus, keys.topic(RIG, "actuator/drive"), forger="viewer",
                           legit="allocator", receiver="sensor", forger_at=ep, receiver_at=ep)
 
 
 def test_the_viewer_hears_everything(bus: Bus, endpoint: str) -> None:
-    heard = Heard()
-    bus.open("viewer", endpoint).declare_subscriber("meshguard/**", heard)
     owners = {"actuator/drive": "allocator", "control/command": "controller",
               "control/state": "controller", "sensor/accel": "sensor",
               "sensor/info": "sensor", "monitor/alerts": "monitor", "monitor/tfd": "monitor"}
-    for topic, identity in owners.items():
-        put_until_heard(bus.open(identity, endpoint), keys.topic(RIG, topic), heard,
-                        topic.encode())
+    publishers = {topic: control_publisher(bus.open(identity, endpoint), keys.topic(RIG, topic))
+                  for topic, identity in owners.items()}
+    heard = Heard()
+    bus.open("viewer", endpoint).declare_subscriber("meshguard/**", heard)
+    for topic, publisher in publishers.items():
+        put_until_heard(publisher, heard, topic.encode())
 
 
 def test_no_session_without_valid_credentials(creds: Path, endpoint: str, tmp_path: Path
@@ -264,14 +295,16 @@ def test_only_the_owner_answers_a_query(bus: Bus, endpoint: str, topic: str, own
     ("actuator/drive", "controller", "allocator", "sensor"),
     ("monitor/alerts", "sensor", "monitor", "viewer"),
 ])
+@pytest.mark.parametrize("policy", ["shipped", "told"])
 def test_a_forbidden_put_is_denied_through_a_mesh(bus: Bus, topic: str, forger: str,
-                                                  legit: str, receiver: str) -> None:
+                                                  legit: str, receiver: str, policy: str
+                                                  ) -> None:
     """Two routers linked over mutual TLS (each recognises the other by its certificate), ACL
     on both: the publisher on one, the subscriber on the other."""
     near, far, link = (f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}",
                        f"tls/localhost:{free_port()}")
-    bus.router([near, link])
-    bus.router([far], connect=(link,))
+    bus.router([near, link], policy=policy)
+    bus.router([far], connect=(link,), policy=policy)
     assert not forged_reaches(bus, keys.topic(RIG, topic), forger=forger, legit=legit,
                               receiver=receiver, forger_at=near, receiver_at=far)
     # and the other way round: the link carries the legitimate traffic in both directions
@@ -292,12 +325,12 @@ def test_a_mesh_link_without_the_router_certificate_is_refused(bus: Bus, creds: 
     for suffix in ("cert", "key"):  # the viewer's certificate in the router's place
         shutil.copy(impostor / f"viewer-{suffix}.pem", impostor / f"router-{suffix}.pem")
     Bus(impostor, bus.stack).router([far], connect=(link,))
+    publisher = control_publisher(bus.open("allocator", near), keys.topic(RIG, "actuator/drive"))
     heard = Heard()
     bus.open("sensor", far).declare_subscriber(keys.topic(RIG, "actuator/drive"), heard)
-    allocator = bus.open("allocator", near)
     deadline = time.monotonic() + 3.0
     while time.monotonic() < deadline and not heard.payloads:
-        allocator.put(keys.topic(RIG, "actuator/drive"), b"legit")
+        publisher.put(b"legit")
         heard.wait(bool, timeout=0.1)
     assert heard.payloads == []
 

@@ -16,7 +16,15 @@ import zenoh
 from common import credentials, keys
 from common.zenoh_config import Tls, client_config
 from tests.conftest import free_port
-from tests.test_access_control import POLICY, RIG, Bus, Heard, forged_reaches, put_until_heard
+from tests.test_access_control import (
+    POLICY,
+    RIG,
+    Bus,
+    Heard,
+    control_publisher,
+    forged_reaches,
+    put_until_heard,
+)
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
                                 reason="openssl is not installed: no throw-away certificates")
@@ -57,11 +65,12 @@ def test_init_makes_a_ca_and_certificates_it_signed(creds: Path) -> None:
 
 
 def test_round_trip_over_tls(bus: Bus, tls_endpoint: str) -> None:
+    publisher = control_publisher(bus.open("allocator", tls_endpoint),
+                                  keys.topic(RIG, "actuator/drive"))
     heard = Heard()
     bus.open("sensor", tls_endpoint).declare_subscriber(keys.topic(RIG, "actuator/drive"),
                                                         heard)
-    put_until_heard(bus.open("allocator", tls_endpoint), keys.topic(RIG, "actuator/drive"),
-                    heard, b"drive")
+    put_until_heard(publisher, heard, b"drive")
 
 
 def test_access_control_holds_over_tls(bus: Bus, tls_endpoint: str) -> None:
