@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 import subprocess
@@ -15,7 +17,9 @@ import zenoh
 
 from common import credentials, keys
 from common.zenoh_config import Tls, client_config
-from tests.conftest import free_port
+from services.cli import build_parser
+from tests.closed_loop import Recorder, wait_for
+from tests.conftest import Spawn, free_port
 from tests.test_access_control import (
     POLICY,
     RIG,
@@ -126,3 +130,31 @@ def test_a_router_reached_by_a_name_outside_its_certificate_is_refused(tmp_path:
                                                      connect_timeout_ms=2000))
         zenoh.open(credentials.client_config_for(creds, "viewer", f"tls/localhost:{port}",
                                                  connect_timeout_ms=5000)).close()
+
+
+def services_take_credentials() -> bool:
+    """Whether ``meshguard run SERVICE`` has ``--credentials`` (the per-service wiring)."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        try:
+            build_parser().parse_args(["run", "allocator", "--credentials", "DIR"])
+        except SystemExit:
+            return False
+    return True
+
+
+@pytest.mark.skipif(not services_take_credentials(),
+                    reason="the services take no --credentials yet (their wiring is pending)")
+def test_the_closed_loop_converges_over_tls(bus: Bus, creds: Path, spawn: Spawn,
+                                            tmp_path: Path) -> None:
+    """Allocator, controller and a lockstep plant as processes, each a mutual-TLS client of a
+    router with access control: the adaptive loop converges to ΔF = αF as on plain TCP."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    bus.router([endpoint])
+    recorder = Recorder(bus.open("viewer", endpoint))
+    common = ("--router", endpoint, "--credentials", str(creds))
+    spawn("run", "allocator", *common)
+    spawn("run", "controller", *common)
+    spawn("run", "plant", *common, "--lockstep", "--speed", "0", "--revs", "40")
+    record = wait_for(lambda r: 39 in r.controller, 120, recorder)
+    assert record.force_amplitude(39, 16) == pytest.approx(0.2 * 500.0, rel=0.01)  # αF
+    assert record.drives, "the plant's drives came through the router"
