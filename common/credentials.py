@@ -3,22 +3,16 @@
 The router's access control (``deploy/router.json5``) knows six identities, one zenoh username
 each; every service and tool connects as the identity of its role (:data:`SERVICE_IDENTITY`):
 
-=============  ===========================================================================
-identity       may (ARCHITECTURE.md)
-=============  ===========================================================================
-``sensor``     put ``sensor/**``, hear ``actuator/drive`` (the plant or the DAQ bridge)
-``allocator``  put ``actuator/drive`` and ``control/state``; hear ``control/command``,
-               ``sensor/accel``
-``controller`` put ``control/command`` and ``control/state``; hear ``sensor/accel``,
-               ``control/state``
-``monitor``    put ``monitor/**``, answer ``monitor/alerts/history``; hear ``sensor/accel``,
-               ``control/state``
-``viewer``     hear and ask everything under ``meshguard/**``, put nothing (dashboards,
-               ``echo``, ``alerts``, ``status``, ``record``, exporter, notifier, ``up``'s watch);
-               the read-only services declare their own ``alive/<service>/*`` token and
-               answer their own ``health/<service>`` key
-``mesh``       another MeshGuard router (a router-to-router link)
-=============  ===========================================================================
+- ``sensor`` (the plant or the DAQ bridge): puts ``sensor/**``, hears ``actuator/drive``;
+- ``allocator``: puts ``actuator/drive`` and ``control/state``; hears ``control/command`` and
+  ``sensor/accel``;
+- ``controller``: puts ``control/command`` and ``control/state``; hears ``sensor/accel`` and
+  ``control/state``;
+- ``monitor``: puts ``monitor/**`` and answers ``monitor/alerts/history``; hears
+  ``sensor/accel`` and ``control/state``;
+- ``viewer``: hears and asks everything under ``meshguard/**`` and puts nothing (dashboard,
+  exporter, notifier, ``echo``, ``alerts``, ``status``, ``record``, ``up``'s watch);
+- ``mesh``: another MeshGuard router (recognised by its certificate on a ``tls/`` link).
 
 Each service also declares its own ``alive/<service>/*`` token and answers its own
 ``health/<service>`` key. A credential directory ``DIR`` (mode 0700, files 0600) holds:
@@ -39,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import stat
@@ -59,7 +54,6 @@ SERVICE_IDENTITY = {
     "allocator": "allocator", "controller": "controller", "monitor": "monitor",
     **{tool: "viewer" for tool in ("dashboard", "echo", "alerts", "status", "record",
                                    "exporter", "notifier", "notify", "up", "viewer")},
-    "router": "mesh", "mesh": "mesh",
 }
 USERS_FILE = "router-users.txt"
 CA_FILE = "ca.pem"
@@ -70,6 +64,7 @@ DEFAULT_DIRECTORY = Path("var/meshguard/credentials")
 DIRECTORY_ENV = "MESHGUARD_CREDENTIALS"
 CERT_DAYS = 825
 _HINT = "make a set with `meshguard credentials init DIR`"
+_HOST = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252})|[0-9A-Fa-f:.]{2,45}")
 
 
 class CredentialsError(ConfigError):
@@ -231,6 +226,9 @@ _EC = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
 def _make_certificates(directory: Path, hosts: Sequence[str], openssl: str) -> list[Path]:
     """A throw-away CA, the router's certificate (valid for ``hosts``, for serving and for
     dialling other routers) and one client certificate per client identity, all by openssl."""
+    for host in hosts:
+        if not _HOST.fullmatch(host):
+            raise CredentialsError(f"TLS host {host!r}: expected a host name or an IP address")
     if shutil.which(openssl) is None:
         raise CredentialsError(f"TLS certificates need {openssl!r}, which is not installed")
     _openssl(openssl, "req", "-x509", *_EC, "-keyout", CA_KEY_FILE, "-out", CA_FILE,

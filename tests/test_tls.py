@@ -158,3 +158,10 @@ def test_the_closed_loop_converges_over_tls(bus: Bus, creds: Path, spawn: Spawn,
     record = wait_for(lambda r: 39 in r.controller, 120, recorder)
     assert record.force_amplitude(39, 16) == pytest.approx(0.2 * 500.0, rel=0.01)  # αF
     assert record.drives, "the plant's drives came through the router"
+
+
+def test_init_refuses_a_host_name_that_is_no_host_name(tmp_path: Path) -> None:
+    for bad in ("bench-pc\nsubjectAltName=DNS:evil", "a,DNS:evil", ""):
+        with pytest.raises(credentials.CredentialsError, match="expected a host name"):
+            credentials.init(tmp_path / "x", tls=True, hosts=[bad])
+    assert not list((tmp_path / "x").glob("*.pem"))
