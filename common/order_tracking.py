@@ -35,7 +35,13 @@ Anti-aliasing. Resampling to ``samples_per_rev`` per revolution samples at
 than ``fs``, a linear-phase FIR low-pass (Kaiser, 60 dB, centred so it adds no delay) with
 its stop band at ``samples_per_rev · f_min / 2`` (pass band to 80 % of it) runs before the
 resampling; at a speed ``f`` the orders up to ``0.4 samples_per_rev · f_min / f`` pass
-untouched. The samples between are read by 4-point (cubic) Lagrange interpolation.
+untouched. In ``mesh`` mode the same low-pass is a raised-cosine gain on the spectrum the
+tracker has already computed (circular, harmless because the ends are dropped). The samples
+between are read by 4-point (cubic) Lagrange interpolation.
+
+Precision. In ``mesh`` mode the FFTs run in single precision (about twice as fast): the
+round-off of the angle is below 10⁻⁸ rad and that of the low-passed samples 2·10⁻⁷ of
+their rms (−134 dB, about a 22-bit ADC's quantisation).
 
 Limits (measured with ``tests/test_order_tracking.py``'s signals: fs 6.4 kHz, 512 samples
 per revolution, mesh order 16, noise at 30 % of the mesh amplitude):
@@ -57,7 +63,7 @@ per revolution, mesh order 16, noise at 30 % of the mesh amplitude):
   in orders 20–40 at 32.00 on every channel.
 * Processing is of whole signals (the mesh band-pass is one FFT of the recording; the tacho
   spline and the anti-alias filter see the whole signal), not streaming: a replay computes
-  the angle domain once and publishes it block by block.
+  the angle domain once and publishes it block by block. Throughput: ``bench/daq_speed.py``.
 
 Exceptions::
 
@@ -80,7 +86,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -106,6 +112,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complexfloating[Any, Any]]  # complex64 or complex128
 Mode = Literal["tacho", "mesh", "none"]
 MODES: tuple[Mode, ...] = ("tacho", "mesh", "none")
 
@@ -337,21 +344,41 @@ def angle_from_tacho(
                       interpolation="cubic")
 
 
-def _band_weights(n: int, fs_hz: float, centre_hz: float, half_hz: float) -> FloatArray:
-    """FFT weights (two-sided, length ``n``): 2 inside ``centre ± half`` (positive
-    frequencies only), raised-cosine edges over the outer fifth, 0 elsewhere."""
-    f = sp_fft.fftfreq(n, 1.0 / fs_hz)
-    distance = np.abs(f - centre_hz) / half_hz
-    taper = np.clip((1.0 - distance) / 0.2, 0.0, 1.0)
-    out: FloatArray = 2.0 * np.where(f > 0, np.sin(0.5 * np.pi * taper) ** 2, 0.0)
-    return out
+KNOTS_PER_REV = 64  # mesh tracking: angle knots per revolution (the phase is smooth)
+MIN_ENVELOPE_RATIO = 0.05  # mesh tracking: the line is lost below this share of its median
 
 
-def _mesh_phase(x: FloatArray, rate: float, centre: float, half: float) -> tuple[FloatArray,
-                                                                                  FloatArray]:
-    """Unwrapped phase (rad) and envelope of the band ``centre ± half`` of ``x``."""
-    analytic = sp_fft.ifft(sp_fft.fft(x) * _band_weights(x.size, rate, centre, half))
-    return np.unwrap(np.angle(analytic)), np.abs(analytic)
+@dataclass(frozen=True)
+class _MeshBand:
+    """The analytic signal of the mesh band, demodulated and decimated: at times
+    ``times_s`` it is ``envelope · exp(j phase)``."""
+
+    times_s: FloatArray
+    phase: FloatArray  # unwrapped, rad
+    envelope: FloatArray  # relative units
+
+
+def _mesh_band(spectrum: ComplexArray, n: int, fs: float, centre: float,
+               half: float, knot_rate: float) -> _MeshBand:
+    """The band ``centre ± half`` Hz (raised-cosine edges over its outer fifth) of a signal of
+    ``n`` samples from its ``rfft``, evaluated at about ``knot_rate`` points per second.
+
+    The band's bins ``k`` go to a short array at ``(k - k0) mod L`` (``k0`` the centre bin);
+    its inverse FFT times ``exp(2πj k0 m / L)`` is the analytic signal at ``t_m = m n / (L
+    fs)``: the carrier is put back exactly in the phase (no full-length inverse FFT, no
+    unwrapping of the fast carrier)."""
+    k = np.arange(math.floor((centre - half) * n / fs), math.ceil((centre + half) * n / fs) + 1)
+    k = k[(k > 0) & (k < spectrum.size)]
+    taper = np.clip((1.0 - np.abs(k * fs / n - centre) / half) / 0.2, 0.0, 1.0)
+    k0 = round(centre * n / fs)
+    length = min(n, 1 << max(4, math.ceil(math.log2(max(n / fs * knot_rate, 4.0 * k.size)))))
+    baseband = np.zeros(length, dtype=np.complex128)
+    baseband[(k - k0) % length] = spectrum[k] * np.sin(0.5 * np.pi * taper) ** 2
+    b = sp_fft.ifft(baseband)
+    m = np.arange(length, dtype=np.float64)
+    phase = 2 * np.pi * k0 * m / length + np.unwrap(np.angle(b))
+    return _MeshBand(times_s=m * (n / (length * fs)), phase=np.asarray(phase, np.float64),
+                     envelope=np.abs(b))
 
 
 def angle_from_mesh(
@@ -361,7 +388,7 @@ def angle_from_mesh(
     mesh_order: int,
     nominal_speed_rpm: float,
     bandwidth_orders: float = 0.5,
-    min_envelope_ratio: float = 0.05,
+    min_envelope_ratio: float = MIN_ENVELOPE_RATIO,
 ) -> ShaftAngle:
     """Shaft angle from the phase of the gear-mesh harmonic (no tachometer).
 
@@ -390,30 +417,40 @@ def angle_from_mesh(
     fs = _positive("fs_hz", fs_hz)
     teeth = _int_at_least("mesh_order", mesh_order, 1)
     f0 = _positive("nominal_speed_rpm", nominal_speed_rpm) / 60.0
+    _check_mesh(arr.size, fs=fs, teeth=teeth, f0=f0, bandwidth_orders=bandwidth_orders)
+    return _mesh_angle(sp_fft.rfft(arr), arr.size, fs=fs, teeth=teeth, f0=f0,
+                       bandwidth_orders=bandwidth_orders, min_envelope_ratio=min_envelope_ratio)
+
+
+def _check_mesh(n: int, *, fs: float, teeth: int, f0: float, bandwidth_orders: float) -> None:
     if not 0 < bandwidth_orders < 1:
         raise OrderTrackingError(f"Parameter {bandwidth_orders=} is not in (0, 1)!")
-    centre, half = teeth * f0, bandwidth_orders * f0
-    if centre + half >= fs / 2:
-        raise OrderTrackingError(f"the mesh band {centre:g} ± {half:g} Hz is above the Nyquist "
+    if (teeth + bandwidth_orders) * f0 >= fs / 2:
+        raise OrderTrackingError(f"the mesh band {teeth * f0:g} Hz is above the Nyquist "
                                  f"frequency {fs / 2:g} Hz")
-    trim = round(math.ceil(2.0 / bandwidth_orders) * fs / f0)
-    if arr.size <= 2 * trim + 8:
-        raise OrderTrackingError(f"{arr.size} samples are too few for mesh tracking: it needs "
-                                 f"more than {2 * trim + 8} ({2 * trim / fs:.3g} s of ends)")
-    phase, envelope = _mesh_phase(arr, fs, centre, half)
-    keep = slice(trim, arr.size - trim)
-    phase, envelope = phase[keep], envelope[keep]
-    times = np.arange(arr.size, dtype=np.float64)[keep] / fs
+    if n <= 2 * math.ceil(2.0 / bandwidth_orders) * fs / f0 + 8:
+        raise OrderTrackingError(f"{n} samples are too few for mesh tracking: it drops "
+                                 f"{math.ceil(2.0 / bandwidth_orders)} revolutions at each end")
+
+
+def _mesh_angle(spectrum: ComplexArray, n: int, *, fs: float, teeth: int, f0: float,
+                bandwidth_orders: float, min_envelope_ratio: float) -> ShaftAngle:
+    """:func:`angle_from_mesh` from the validated signal's ``rfft``."""
+    centre, half = teeth * f0, bandwidth_orders * f0
+    band = _mesh_band(spectrum, n, fs, centre, half, KNOTS_PER_REV * f0)
+    trim_s = math.ceil(2.0 / bandwidth_orders) / f0
+    keep = (band.times_s >= trim_s) & (band.times_s <= (n - 1) / fs - trim_s)
+    times, phase, envelope = band.times_s[keep], band.phase[keep], band.envelope[keep]
     faded = np.flatnonzero(envelope < min_envelope_ratio * np.median(envelope))
-    period = max(1, round(fs / f0))
-    inst_hz = (phase[period:] - phase[:-period]) * fs / (2 * np.pi * period)
+    period = max(1, round(1.0 / (f0 * (times[1] - times[0]))))  # knots per revolution
+    inst_hz = (phase[period:] - phase[:-period]) / (2 * np.pi * (times[period] - times[0]))
     astray = np.flatnonzero(np.abs(inst_hz - centre) > 0.8 * half)  # the band's flat part
     for where, why in ((faded, "the mesh line faded"), (astray, "the mesh frequency left the "
                                                         "band")):
         if where.size:
             raise TrackingLostError(
                 f"mesh tracking lost at t = {times[where[0]]:.4f} s: {why} "
-                f"({centre:g} ± {0.8 * half:g} Hz); the speed is outside {nominal_speed_rpm:g} "
+                f"({centre:g} ± {0.8 * half:g} Hz); the speed is outside {f0 * 60:g} "
                 f"rpm × (1 ± {0.8 * bandwidth_orders / teeth:.2%}) or the channel has no mesh "
                 "line")
     return ShaftAngle(times_s=times, angles_rev=phase / (2 * np.pi * teeth))
@@ -441,19 +478,28 @@ def _lowpass(samples: FloatArray, fs: float, stop_hz: float) -> FloatArray:
     return out
 
 
+def _fft_lowpass(spectra: ComplexArray, n: int, fs: float, stop_hz: float
+                 ) -> FloatArray:
+    """Zero-phase circular low-pass from the rows' ``rfft``: 1 to 0.8·stop_hz, a
+    raised-cosine to 0 at stop_hz (its impulse response lasts about 5 / stop_hz)."""
+    bins = min(spectra.shape[1], math.ceil(stop_hz * n / fs) + 1)
+    f = np.arange(bins) * (fs / n)
+    gain = np.cos(0.5 * np.pi * np.clip((f / stop_hz - 0.8) / 0.2, 0.0, 1.0)) ** 2
+    out: FloatArray = sp_fft.irfft(spectra[:, :bins] * gain.astype(np.float32), n=n, axis=1)
+    return out
+
+
 def _cubic_read(samples: FloatArray, positions: FloatArray) -> FloatArray:
     """4-point Lagrange interpolation of every row at fractional sample positions (each in
     ``[1, N - 2)``)."""
     i = np.floor(positions).astype(np.intp)
     u = positions - i
     um1, up1, um2 = u - 1.0, u + 1.0, u - 2.0
-    w0 = -u * um1 * um2 / 6.0
-    w1 = up1 * um1 * um2 / 2.0
-    w2 = -up1 * u * um2 / 2.0
-    w3 = up1 * u * um1 / 6.0
-    out: FloatArray = (samples[:, i - 1] * w0 + samples[:, i] * w1 + samples[:, i + 1] * w2
-                       + samples[:, i + 2] * w3)
-    return out
+    out: FloatArray = (samples[:, i - 1] * (-u * um1 * um2 / 6.0)
+                       + samples[:, i] * (up1 * um1 * um2 / 2.0)
+                       + samples[:, i + 1] * (-up1 * u * um2 / 2.0)
+                       + samples[:, i + 2] * (up1 * u * um1 / 6.0))
+    return out.astype(np.float64, copy=False)
 
 
 def resample_to_angle(
@@ -486,9 +532,16 @@ def resample_to_angle(
     AngleDomain
         The whole revolutions inside the angle's span and the signal.
     """
-    x = _samples(samples, 2)
-    fs = _positive("fs_hz", fs_hz)
-    spr = _int_at_least("samples_per_rev", samples_per_rev, 8)
+    return _resample(_samples(samples, 2), angle, fs=_positive("fs_hz", fs_hz),
+                     spr=_int_at_least("samples_per_rev", samples_per_rev, 8),
+                     anti_alias=anti_alias)
+
+
+def _resample(x: FloatArray, angle: ShaftAngle, *, fs: float, spr: int, anti_alias: bool,
+              spectra: ComplexArray | None = None) -> AngleDomain:
+    """:func:`resample_to_angle` of validated samples. With ``spectra`` (the ``rfft`` of
+    ``x``) the low-pass runs in the frequency domain -- circular, so only where the angle
+    leaves out the ends of the signal (mesh tracking)."""
     n = x.shape[1]
     begin_s, end_s = max(angle.times_s[0], 1.0 / fs), min(angle.times_s[-1], (n - 3) / fs)
     if end_s <= begin_s:
@@ -504,7 +557,9 @@ def resample_to_angle(
     if not np.all(periods > 0):
         raise OrderTrackingError("the shaft angle is not increasing")
     if anti_alias and spr / periods.max() < fs:
-        x = _lowpass(x, fs, 0.5 * spr / periods.max())
+        stop_hz = 0.5 * spr / periods.max()
+        x = _lowpass(x, fs, stop_hz) if spectra is None else _fft_lowpass(spectra, n, fs,
+                                                                          stop_hz)
     out = _cubic_read(x, np.clip(times[:-1] * fs, 1.0, n - 2.0 - 1e-9))
     return AngleDomain(samples=out, samples_per_rev=spr, speed_rpm=60.0 / periods,
                        start_s=bounds[:-1], first_rev=first)
@@ -559,6 +614,7 @@ def order_track(
     """
     x = _samples(samples, 2)
     fs = _positive("fs_hz", fs_hz)
+    spectra: ComplexArray | None = None
     if mode == "tacho":
         if tacho_channel is None or not 0 <= tacho_channel < x.shape[0]:
             raise OrderTrackingError(f"mode 'tacho' needs a tacho_channel in 0..{x.shape[0] - 1}"
@@ -574,24 +630,26 @@ def order_track(
         if mesh_order is None or nominal_speed_rpm is None:
             raise OrderTrackingError("mode 'mesh' needs mesh_order and nominal_speed_rpm")
         teeth = _int_at_least("mesh_order", mesh_order, 1)
-        if reference_channel is None:
-            reference_channel = mesh_reference_channel(x, fs_hz=fs, mesh_order=teeth,
-                                                       nominal_speed_rpm=nominal_speed_rpm,
-                                                       bandwidth_orders=bandwidth_orders)
-        elif not 0 <= reference_channel < x.shape[0]:
+        f0 = _positive("nominal_speed_rpm", nominal_speed_rpm) / 60.0
+        if reference_channel is not None and not 0 <= reference_channel < x.shape[0]:
             raise OrderTrackingError(f"reference_channel={reference_channel!r} is not in "
                                      f"0..{x.shape[0] - 1}")
-        reference = x[reference_channel]
-        angle = angle_from_mesh(reference, fs_hz=fs, mesh_order=teeth,
-                                nominal_speed_rpm=nominal_speed_rpm,
-                                bandwidth_orders=bandwidth_orders)
+        _check_mesh(x.shape[1], fs=fs, teeth=teeth, f0=f0, bandwidth_orders=bandwidth_orders)
+        spectra = sp_fft.rfft(x.astype(np.float32), axis=1)  # single precision: module doc
+        if reference_channel is None:
+            reference_channel = _reference_row(spectra, x.shape[1], fs=fs, centre=teeth * f0,
+                                               half=bandwidth_orders * f0, f0=f0)
+        angle = _mesh_angle(spectra[reference_channel], x.shape[1], fs=fs, teeth=teeth, f0=f0,
+                            bandwidth_orders=bandwidth_orders,
+                            min_envelope_ratio=MIN_ENVELOPE_RATIO)
     elif mode == "none":
         if nominal_speed_rpm is None:
             raise OrderTrackingError("mode 'none' needs nominal_speed_rpm")
         angle = angle_constant(x.shape[1], fs_hz=fs, nominal_speed_rpm=nominal_speed_rpm)
     else:
         raise OrderTrackingError(f"Parameter {mode=} is not one of {', '.join(MODES)}!")
-    domain = resample_to_angle(x, angle, fs_hz=fs, samples_per_rev=samples_per_rev)
+    domain = _resample(x, angle, fs=fs, spr=_int_at_least("samples_per_rev", samples_per_rev, 8),
+                       anti_alias=True, spectra=spectra)
     if mode != "tacho":
         _check_speeds(domain.speed_rpm, domain.start_s, min_speed_rpm, max_speed_rpm)
     return domain
@@ -604,8 +662,14 @@ def mesh_reference_channel(samples: ArrayLike, *, fs_hz: float, mesh_order: int,
     impacts of a damaged tooth make it dip)."""
     x = _samples(samples, 2)
     f0 = _positive("nominal_speed_rpm", nominal_speed_rpm) / 60.0
-    weights = _band_weights(x.shape[1], fs_hz, mesh_order * f0, bandwidth_orders * f0)
-    envelope = np.abs(sp_fft.ifft(sp_fft.fft(x, axis=1) * weights, axis=1))
-    depth = np.percentile(envelope, 1.0, axis=1) / np.maximum(np.median(envelope, axis=1),
-                                                               1e-300)
+    return _reference_row(sp_fft.rfft(x, axis=1), x.shape[1], fs=_positive("fs_hz", fs_hz),
+                          centre=mesh_order * f0, half=bandwidth_orders * f0, f0=f0)
+
+
+def _reference_row(spectra: ComplexArray, n: int, *, fs: float, centre: float,
+                   half: float, f0: float) -> int:
+    depth = []
+    for spectrum in spectra:
+        envelope = _mesh_band(spectrum, n, fs, centre, half, KNOTS_PER_REV * f0).envelope
+        depth.append(np.percentile(envelope, 1.0) / max(float(np.median(envelope)), 1e-300))
     return int(np.argmax(depth))

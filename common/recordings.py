@@ -481,7 +481,11 @@ def read_recording(
         raise SampleRateError(f"{path}: the file does not say its sample rate: give --fs-hz")
     rows = _select(names, channels, path)
     first, last = _span(data.shape[1], rate, start_s, end_s, path)
-    samples = data[rows, first:last] * _scale_vector(scale, len(rows))[:, None]
+    samples = data if rows == list(range(data.shape[0])) else data[rows]
+    samples = samples[:, first:last]
+    gains = _scale_vector(scale, len(rows))
+    if np.any(gains != 1.0):
+        samples = samples * gains[:, None]
     bad = ~np.isfinite(samples)
     if bad.any():
         row, col = np.argwhere(bad)[0]
