@@ -25,7 +25,7 @@ each one is compared with what the healthy gear gave:
 The real check (``tests/test_indicator_baseline.py``, SpectraQuest GFD recordings, mesh
 tracking N = 32 at 29.75 Hz, 512 samples/rev, TSA of 10 revolutions, defaults 6 scales /
 ratio 1.5 / 12 revolutions): a baseline learned on the first half of the healthy ``h30hz0``
-(97 revolutions) raises nothing on its second half (85 TSAs); on the broken-tooth ``b30hz0``
+(94 revolutions) raises nothing on its second half (85 TSAs); on the broken-tooth ``b30hz0``
 (187 TSAs) it raises ``indicator_excursion`` for a1's NB4 and sideband level factor at
 revolution 20 (the 12th TSA judged) and for a2's energy ratio at revolution 144. Medians
 over all TSAs of each file (``python -m tests.test_indicator_baseline`` prints every
