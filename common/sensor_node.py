@@ -218,6 +218,12 @@ class ReplayNode:
         return "ignored"
 
     @property
+    def domain(self) -> AngleDomain:
+        """The whole angle-domain recording (for ``baseline learn``: ``learn_baseline(
+        node.domain.by_revolution(), channels=[c.name for c in node.info().channels], …)``)."""
+        return self._domain
+
+    @property
     def _position(self) -> int:
         """Where the next block starts within the angle-domain recording."""
         return self._next % self._domain.samples.shape[1]

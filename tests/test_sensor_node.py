@@ -80,6 +80,7 @@ def test_replay_streams_the_tracked_recording_and_ends(tmp_path: Path) -> None:
     np.testing.assert_array_equal([b.speed_rpm for b in per_rev], domain.speed_rpm)
     np.testing.assert_allclose([b.time_s for b in per_rev], domain.start_s)
     assert all(b.loop == 0 for b in blocks) and node.step() is None
+    np.testing.assert_array_equal(node.domain.samples, domain.samples)
     assert [c.name for c in node.info().channels] == ["ch0", "ch1"]
 
 
