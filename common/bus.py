@@ -1,10 +1,15 @@
-"""A small layer over zenoh: sessions from config, publishers that number their messages,
-subscribers that hand raw samples to a bounded queue, validation counters, liveliness.
+"""The bus a service talks to: one :class:`Bus` interface, two implementations side by side.
 
-Zenoh callbacks run on zenoh's threads; they only copy the payload into an :class:`Inbox`
-(never decode, never call zenoh). The service's own thread takes items off the inbox and
-decodes them with :meth:`Inbox.decode`, which validates, counts rejects by reason and logs each
-reason at most once per ``LOG_INTERVAL_S``.
+- :class:`ZenohBus`: one zenoh client session for one rig (the services' real bus).
+- :class:`MemoryBus`: buses on one in-process :class:`MemoryNetwork`, for unit tests of wiring
+  and for benches: a put is delivered synchronously into every matching subscriber's inbox,
+  queries reach the matching queryables, liveliness tokens are visible to every bus.
+
+Both take the same inboxes. Zenoh callbacks (or the memory network) only copy the payload into
+an :class:`Inbox` (never decode, never call zenoh) and wake the bus's :class:`Wakeup`; the
+service's own thread blocks in :meth:`Bus.wait` until anything arrived in any of its inboxes
+(or ``stop`` is set), takes the items off and decodes them with :meth:`Inbox.decode`, which
+validates, counts rejects by reason and logs each reason at most once per ``LOG_INTERVAL_S``.
 """
 
 from __future__ import annotations
@@ -18,8 +23,8 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from typing import Any, TypeVar
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TypeVar
 
 import zenoh
 
@@ -37,6 +42,7 @@ from .revolution import AssemblerState, Revolution, feed
 log = logging.getLogger("meshguard.bus")
 M = TypeVar("M", bound=Message)
 LOG_INTERVAL_S = 10.0
+STOP_CHECK_S = 0.1  # longest a Bus.wait goes without looking at its stop event
 _SCOUTING_OFF = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
@@ -69,6 +75,42 @@ class Received:
     key: str
     payload: bytes
     deleted: bool = False
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One reply to :meth:`Bus.get`: ``ok`` False for an error reply (``payload`` its text)."""
+
+    key: str
+    payload: bytes
+    ok: bool
+
+
+class Wakeup:
+    """One wake-up for all of a service's inboxes: callbacks :meth:`notify`, the service's
+    thread blocks in :meth:`wait`."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._pending = False
+
+    def notify(self) -> None:
+        with self._cond:
+            self._pending = True
+            self._cond.notify_all()
+
+    def wait(self, stop: threading.Event, timeout: float) -> bool:
+        """Block until something arrived since the last wait, ``stop`` is set, or ``timeout``
+        s passed (``stop`` is looked at every ``STOP_CHECK_S``); True if something arrived."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._pending and not stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, STOP_CHECK_S))
+            arrived, self._pending = self._pending, False
+        return arrived
 
 
 class Rejects:
@@ -117,26 +159,34 @@ class SeqTracker:
 
 
 class Inbox:
-    """Bounded queue fed by zenoh callbacks; overflow drops the new sample and counts it."""
+    """Bounded queue fed by zenoh callbacks (or a :class:`MemoryNetwork`); overflow drops the
+    new sample and counts it. :meth:`Bus.subscribe` attaches the bus's :class:`Wakeup`."""
 
     def __init__(self, service: str, maxsize: int = 4096) -> None:
         self._q: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
         self.rejects = Rejects(service)
         self.seq = SeqTracker()
         self.overflow = 0
+        self.wakeup: Wakeup | None = None
 
-    def callback(self, sample: zenoh.Sample) -> None:
-        """The zenoh handler: copy and enqueue, nothing else."""
-        item = Received(str(sample.key_expr), sample.payload.to_bytes(),
-                        sample.kind == zenoh.SampleKind.DELETE)
+    def push(self, item: Received) -> None:
+        """Enqueue ``item`` (or count it as overflow) and wake the service."""
         try:
             self._q.put_nowait(item)
         except queue.Full:
             self.overflow += 1
+        if self.wakeup is not None:
+            self.wakeup.notify()
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        """The zenoh handler: copy and enqueue, nothing else."""
+        self.push(Received(str(sample.key_expr), sample.payload.to_bytes(),
+                           sample.kind == zenoh.SampleKind.DELETE))
 
     def get(self, timeout: float) -> Received | None:
+        """The next item, waiting up to ``timeout`` s (0: only what is already there)."""
         try:
-            return self._q.get(timeout=timeout)
+            return self._q.get(timeout=timeout) if timeout > 0 else self._q.get_nowait()
         except queue.Empty:
             return None
 
@@ -181,20 +231,38 @@ class Inbox:
         return msg
 
 
+class Query(Protocol):
+    """What a service uses of a query waiting in a :class:`QueryInbox` (``zenoh.Query``, or a
+    :class:`MemoryQuery`). Use it as a context manager: leaving it finalises the query."""
+
+    @property
+    def key_expr(self) -> Any: ...
+    @property
+    def parameters(self) -> Any: ...  # .get(name) -> str | None
+    def reply(self, key_expr: Any, payload: Any) -> Any: ...
+    def reply_err(self, payload: Any) -> Any: ...
+    def drop(self) -> None: ...
+    def __enter__(self) -> Any: ...
+    def __exit__(self, *exc: Any) -> Any: ...
+
+
 class QueryInbox:
     """Bounded queue of incoming queries, answered by the service's thread; overflow drops."""
 
     def __init__(self, maxsize: int = 64) -> None:
-        self._q: queue.Queue[zenoh.Query] = queue.Queue(maxsize=maxsize)
+        self._q: queue.Queue[Query] = queue.Queue(maxsize=maxsize)
+        self.wakeup: Wakeup | None = None
 
-    def callback(self, query: zenoh.Query) -> None:
+    def callback(self, query: Query) -> None:
         """The zenoh handler: enqueue, nothing else."""
         try:
             self._q.put_nowait(query)
         except queue.Full:
             query.drop()
+        if self.wakeup is not None:
+            self.wakeup.notify()
 
-    def drain(self) -> Iterator[zenoh.Query]:
+    def drain(self) -> Iterator[Query]:
         while True:
             try:
                 yield self._q.get_nowait()
@@ -221,7 +289,8 @@ class SampleInbox(Inbox):
         return self.assembler.dropped + self.seq.gaps + self.overflow
 
     def next_revolutions(self, timeout: float) -> list[Revolution]:
-        """Wait up to ``timeout`` s for one block; return the revolutions it completed."""
+        """Take one block, waiting up to ``timeout`` s (0: only if one is already there);
+        return the revolutions it completed."""
         item = self.get(timeout)
         block = None if item is None else self.decode(item, SampleBlock)
         if block is None:
@@ -234,27 +303,112 @@ class SampleInbox(Inbox):
         return feed(self.assembler, block.first_index, block.angle_rad, block.samples)
 
 
-class Bus:
-    """One service's zenoh session for one rig. Use as a context manager.
+class Sink(Protocol):
+    """Where a :class:`NumberedPublisher` puts its bytes (a ``zenoh.Publisher``, say)."""
+
+    def put(self, payload: bytes, /) -> Any: ...
+
+
+class NumberedPublisher:
+    """Builds messages with this publisher's rig and next ``seq`` and puts them."""
+
+    def __init__(self, sink: Sink, rig: str) -> None:
+        self._sink = sink
+        self.rig = rig
+        self.seq = 0
+
+    def build(self, cls: type[M], **fields: Any) -> M:
+        """A message stamped with this publisher's rig and next ``seq`` (not yet sent)."""
+        return cls(rig=self.rig, seq=self.seq, **fields)
+
+    def put(self, msg: Message) -> None:
+        """Send a message from :meth:`build`; the next one gets the next ``seq``."""
+        if msg.seq != self.seq:
+            raise ValueError(f"message seq {msg.seq} is not this publisher's next, {self.seq}")
+        self._sink.put(msg.encode())
+        self.seq += 1
+
+    def send(self, cls: type[M], **fields: Any) -> M:
+        msg = self.build(cls, **fields)
+        self.put(msg)
+        return msg
+
+
+class Bus(Protocol):
+    """One service's connection to the bus for one rig; use it as a context manager.
 
     ``publisher(topic, control=True)`` gives the control-path QoS of ARCHITECTURE.md (reliable,
     congestion control BLOCK, real-time priority, express); ``control=False`` the sensor-stream
-    QoS (DROP: a slow consumer never throttles the sensor node).
+    QoS (DROP: a slow consumer never throttles the sensor node). Topics are relative to
+    ``meshguard/<rig>/`` (``common.keys``); ``subscribe`` may name another rig, or ``*``.
     """
 
-    def __init__(self, endpoint: str, rig: str, service: str) -> None:
+    rig: str
+    service: str
+
+    def publisher(self, topic: str, *, control: bool) -> NumberedPublisher: ...
+    def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None: ...
+    def queryable(self, topic: str, inbox: QueryInbox) -> None:
+        """Declare a queryable whose queries wait in ``inbox``."""
+    def get(self, topic: str, *, parameters: str = "", timeout: float = 5.0
+            ) -> list[Reply]:
+        """Query ``meshguard/<rig>/<topic>?<parameters>``; every reply within ``timeout`` s."""
+    def declare_alive(self) -> None:
+        """Declare ``meshguard/<rig>/alive/<service>/<pid>`` while the bus lives."""
+    def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
+        """``(service, pid)`` of every live token of this rig (``service="*"``: all)."""
+    def wait(self, stop: threading.Event, timeout: float) -> bool:
+        """Block until anything arrived in any of this bus's inboxes, ``stop`` is set, or
+        ``timeout`` s passed; True if something arrived."""
+    def close(self) -> None: ...
+    def __enter__(self) -> Bus: ...
+    def __exit__(self, *exc: object) -> None: ...
+
+
+class _Wiring:
+    """What both implementations share: rig, service, the wake-up, the context manager."""
+
+    def __init__(self, rig: str, service: str) -> None:
         self.rig = keys.check_rig(rig)
         self.service = service
-        self.session = zenoh.open(client_config(endpoint))
-        self._token: Any = None
-        self._lock = threading.Lock()
-        self._declared: list[Any] = []
+        self.wakeup = Wakeup()
 
-    def __enter__(self) -> Bus:
+    def _attach(self, inbox: Inbox | QueryInbox) -> None:
+        inbox.wakeup = self.wakeup
+
+    def wait(self, stop: threading.Event, timeout: float) -> bool:
+        return self.wakeup.wait(stop, timeout)
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> _Wiring:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _selector(rig: str, topic: str, parameters: str) -> str:
+    key = keys.topic(rig, topic)
+    return f"{key}?{parameters}" if parameters else key
+
+
+def _alive_pairs(found: list[str]) -> list[tuple[str, int]]:
+    return sorted({keys.parse_alive(key)[1:] for key in found})
+
+
+class ZenohBus(_Wiring):
+    """One service's zenoh session for one rig (:class:`Bus`)."""
+
+    def __init__(self, endpoint: str, rig: str, service: str) -> None:
+        super().__init__(rig, service)
+        self.session = open_session(endpoint)
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+
+    def __enter__(self) -> ZenohBus:
+        return self
 
     def close(self) -> None:
         with self._lock:
@@ -265,10 +419,12 @@ class Bus:
             self.session.close()
 
     def declare_alive(self) -> None:
-        """Declare ``meshguard/<rig>/alive/<service>/<pid>`` while the session lives."""
-        self._token = self.session.liveliness().declare_token(
-            keys.alive(self.rig, self.service, os.getpid()))
-        self._declared.append(self._token)
+        self._declared.append(self.session.liveliness().declare_token(
+            keys.alive(self.rig, self.service, os.getpid())))
+
+    def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
+        replies = self.session.liveliness().get(keys.alive(self.rig, service), timeout=timeout)
+        return _alive_pairs([str(r.ok.key_expr) for r in replies if r.ok is not None])
 
     def publisher(self, topic: str, *, control: bool) -> NumberedPublisher:
         key = keys.topic(self.rig, topic)
@@ -284,35 +440,171 @@ class Bus:
         return NumberedPublisher(pub, self.rig)
 
     def queryable(self, topic: str, inbox: QueryInbox) -> None:
-        """Declare a queryable whose queries wait in ``inbox``."""
+        self._attach(inbox)
         self._declared.append(
             self.session.declare_queryable(keys.topic(self.rig, topic), inbox.callback))
 
     def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
+        self._attach(inbox)
         sub = self.session.declare_subscriber(keys.topic(rig or self.rig, topic), inbox.callback)
         self._declared.append(sub)
 
+    def get(self, topic: str, *, parameters: str = "", timeout: float = 5.0) -> list[Reply]:
+        out = []
+        for reply in self.session.get(_selector(self.rig, topic, parameters), timeout=timeout):
+            if reply.ok is not None:
+                out.append(Reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True))
+            else:
+                err = reply.err
+                out.append(Reply("", err.payload.to_bytes() if err else b"", False))
+        return out
 
-class NumberedPublisher:
-    """Builds messages with this publisher's rig and next ``seq`` and puts them."""
 
-    def __init__(self, publisher: zenoh.Publisher, rig: str) -> None:
-        self._pub = publisher
-        self.rig = rig
-        self.seq = 0
+def open_session(endpoint: str) -> zenoh.Session:
+    """The one place a MeshGuard client opens its zenoh session."""
+    return zenoh.open(client_config(endpoint))
 
-    def build(self, cls: type[M], **fields: Any) -> M:
-        """A message stamped with this publisher's rig and next ``seq`` (not yet sent)."""
-        return cls(rig=self.rig, seq=self.seq, **fields)
 
-    def put(self, msg: Message) -> None:
-        """Send a message from :meth:`build`; the next one gets the next ``seq``."""
-        if msg.seq != self.seq:
-            raise ValueError(f"message seq {msg.seq} is not this publisher's next, {self.seq}")
-        self._pub.put(msg.encode())
-        self.seq += 1
+# ---------------------------------------------------------------------------------------------
+# The in-memory twin.
 
-    def send(self, cls: type[M], **fields: Any) -> M:
-        msg = self.build(cls, **fields)
-        self.put(msg)
-        return msg
+
+def _intersects(a: str, b: str) -> bool:
+    return bool(zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b)))
+
+
+class MemoryQuery:
+    """A query on a :class:`MemoryNetwork`, answered like a ``zenoh.Query``: replies must
+    intersect its key expression; leaving the ``with`` block (or :meth:`drop`) finalises it."""
+
+    def __init__(self, key_expr: str, parameters: str) -> None:
+        self.key_expr = key_expr
+        self.parameters: dict[str, str] = dict(
+            part.partition("=")[::2] for part in parameters.split(";") if part)
+        self.replies: list[Reply] = []
+        self.done = threading.Event()
+
+    def reply(self, key_expr: Any, payload: bytes) -> None:
+        key = str(key_expr)
+        if not _intersects(key, self.key_expr):
+            raise zenoh.ZError(f"Attempted to reply on `{key}`, which does not intersect "
+                               f"with query `{self.key_expr}`")
+        self.replies.append(Reply(key, bytes(payload), True))
+
+    def reply_err(self, payload: bytes) -> None:
+        self.replies.append(Reply("", bytes(payload), False))
+
+    def drop(self) -> None:
+        self.done.set()
+
+    def __enter__(self) -> MemoryQuery:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.drop()
+
+
+@dataclass
+class MemoryNetwork:
+    """The in-process stand-in for a router: every :class:`MemoryBus` made by :meth:`bus`
+    sees the others' puts (delivered synchronously, in the putting thread), queryables and
+    liveliness tokens. Key expressions match as in zenoh (``*``, ``**``)."""
+
+    subscribers: list[tuple[str, Inbox]] = field(default_factory=list)
+    queryables: list[tuple[str, QueryInbox]] = field(default_factory=list)
+    tokens: list[str] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def bus(self, rig: str, service: str) -> MemoryBus:
+        return MemoryBus(self, rig, service)
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            targets = [inbox for expr, inbox in self.subscribers if _intersects(expr, key)]
+        for inbox in targets:
+            inbox.push(Received(key, payload))
+
+    def get(self, selector: str, timeout: float) -> list[Reply]:
+        """Hand a query to every matching queryable; wait (up to ``timeout`` s) until each
+        finalised it, as a zenoh ``get`` does (an unanswered one yields an error reply)."""
+        key, _, parameters = selector.partition("?")
+        with self.lock:
+            targets = [inbox for expr, inbox in self.queryables if _intersects(expr, key)]
+        queries = [MemoryQuery(key, parameters) for _ in targets]
+        for inbox, query in zip(targets, queries, strict=True):
+            inbox.callback(query)
+        deadline = time.monotonic() + timeout
+        out: list[Reply] = []
+        for query in queries:
+            if not query.done.wait(max(0.0, deadline - time.monotonic())):
+                out.append(Reply("", b"Timeout", False))
+            out.extend(query.replies)
+        return out
+
+    def live(self, selector: str) -> list[str]:
+        with self.lock:
+            return [token for token in self.tokens if _intersects(selector, token)]
+
+
+class MemoryBus(_Wiring):
+    """A :class:`Bus` on a :class:`MemoryNetwork` (no zenoh session, no threads)."""
+
+    def __init__(self, network: MemoryNetwork, rig: str, service: str) -> None:
+        super().__init__(rig, service)
+        self.network = network
+        self._subscribed: list[tuple[str, Inbox]] = []
+        self._queryables: list[tuple[str, QueryInbox]] = []
+        self._tokens: list[str] = []
+
+    def __enter__(self) -> MemoryBus:
+        return self
+
+    def close(self) -> None:
+        net = self.network
+        with net.lock:
+            net.subscribers[:] = [s for s in net.subscribers if s not in self._subscribed]
+            net.queryables[:] = [q for q in net.queryables if q not in self._queryables]
+            for token in self._tokens:
+                net.tokens.remove(token)
+        self._subscribed.clear()
+        self._queryables.clear()
+        self._tokens.clear()
+
+    def publisher(self, topic: str, *, control: bool) -> NumberedPublisher:
+        return NumberedPublisher(_MemorySink(self.network, keys.topic(self.rig, topic)),
+                                 self.rig)
+
+    def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
+        self._attach(inbox)
+        entry = (keys.topic(rig or self.rig, topic), inbox)
+        self._subscribed.append(entry)
+        with self.network.lock:
+            self.network.subscribers.append(entry)
+
+    def queryable(self, topic: str, inbox: QueryInbox) -> None:
+        self._attach(inbox)
+        entry = (keys.topic(self.rig, topic), inbox)
+        self._queryables.append(entry)
+        with self.network.lock:
+            self.network.queryables.append(entry)
+
+    def get(self, topic: str, *, parameters: str = "", timeout: float = 5.0) -> list[Reply]:
+        return self.network.get(_selector(self.rig, topic, parameters), timeout)
+
+    def declare_alive(self) -> None:
+        token = keys.alive(self.rig, self.service, os.getpid())
+        self._tokens.append(token)
+        with self.network.lock:
+            self.network.tokens.append(token)
+
+    def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
+        return _alive_pairs(self.network.live(keys.alive(self.rig, service)))
+
+
+@dataclass(frozen=True)
+class _MemorySink:
+    network: MemoryNetwork
+    key: str
+
+    def put(self, payload: bytes, /) -> None:
+        self.network.put(self.key, payload)

@@ -9,14 +9,14 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO
 
 import pytest
 import zenoh
 
-from common.bus import client_config, router_config
+from common.bus import Bus, MemoryNetwork, ZenohBus, client_config, router_config
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -95,3 +95,25 @@ def wait_alive(session: zenoh.Session, rig: str, service: str, timeout: float = 
             return
         time.sleep(0.05)
     raise AssertionError(f"{service} of rig {rig} not alive within {timeout} s")
+
+
+BusFactory = Callable[[str], Bus]
+
+
+@pytest.fixture(params=["memory", "zenoh"])
+def make_bus(request: pytest.FixtureRequest) -> Iterator[BusFactory]:
+    """``make_bus(service)``: a bus for rig ``rig1``, all on one in-memory network or all
+    clients of one real router (the same test runs on both); closed at teardown."""
+    made: list[Bus] = []
+    network = MemoryNetwork()
+    endpoint = request.getfixturevalue("router") if request.param == "zenoh" else ""
+
+    def make(service: str) -> Bus:
+        bus: Bus = (network.bus("rig1", service) if request.param == "memory"
+                    else ZenohBus(endpoint, "rig1", service))
+        made.append(bus)
+        return bus
+
+    yield make
+    for bus in reversed(made):
+        bus.close()

@@ -22,11 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import allocation, keys
-from common.bus import Bus, Inbox
+from common.bus import Bus, Inbox, ZenohBus
 from common.config import Config
 from common.messages import ActuatorDrive, AllocatorState, ControlCommand, SampleBlock
 
 log = logging.getLogger("meshguard.allocator")
+WAIT_S = 1.0  # longest wait for a command or a block before looking again
 FloatArray = NDArray[np.float64]
 
 
@@ -119,8 +120,8 @@ class AllocatorNode:
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            item = self.commands.get(timeout=0.002)
-            for raw in ([item] if item is not None else []) + list(self.commands.drain()):
+            self.bus.wait(stop, WAIT_S)
+            for raw in self.commands.drain():
                 cmd = self.commands.decode(raw, ControlCommand)
                 if cmd is not None:
                     self.on_command(cmd)
@@ -133,7 +134,7 @@ class AllocatorNode:
 
 
 def run(cfg: Config, stop: threading.Event) -> int:
-    with Bus(cfg.bus.router_endpoint, cfg.rig, "allocator") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "allocator") as bus:
         node = AllocatorNode(cfg, bus)
         log.info("allocator up: rig %s, limits %.0f N, %.3g N/s, watchdog %d revs", cfg.rig,
                  cfg.allocator.max_force_n, cfg.allocator.max_slew_n_per_s,

@@ -29,7 +29,7 @@ import numpy as np
 from common import harmonic_control as hc
 from common import keys, sensors
 from common.allocation import max_force_ratio
-from common.bus import Bus, Inbox, SampleInbox
+from common.bus import Bus, Inbox, SampleInbox, ZenohBus
 from common.config import Config
 from common.messages import AllocatorState, ControlCommand, ControllerState
 from common.revolution import Revolution
@@ -37,6 +37,7 @@ from common.revolution import Revolution
 log = logging.getLogger("meshguard.controller")
 HELLO_WAIT_S = 0.5
 HELLO_PERIOD_S = 1.0
+WAIT_S = 1.0  # longest wait for a block or a state before looking again
 IDENTIFY_MIN_EXCITATION = 1e-3  # m/s²: skip RLS updates whose predicted change is below this
 
 
@@ -160,7 +161,7 @@ class ControllerNode:
                 log.info("no samples yet: sent zero commands for revolutions 0–%d",
                          self.cfg.controller.delay_revs)
                 deadline = time.monotonic() + HELLO_PERIOD_S
-            time.sleep(0.01)
+            self.bus.wait(stop, max(0.0, deadline - time.monotonic()))
 
     def run(self, stop: threading.Event) -> None:
         self.hello(stop)
@@ -169,8 +170,10 @@ class ControllerNode:
                 msg = self.allocator.decode_one_of(raw, (AllocatorState, ControllerState))
                 if isinstance(msg, AllocatorState):
                     self.on_allocator(msg)
-            for rev in self.inbox.next_revolutions(timeout=0.05):
+            for rev in self.inbox.next_revolutions(timeout=0):  # one block
                 self.on_revolution(rev)
+            if not self.inbox.peek():
+                self.bus.wait(stop, WAIT_S)
         log.info("controller stopped: %d commands, %d late, %d rejected %s, %d gaps, %d "
                  "restarts after the allocator's watchdog", self.cmd_pub.seq, self.late,
                  self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.inbox.lost,
@@ -178,7 +181,7 @@ class ControllerNode:
 
 
 def run(cfg: Config, stop: threading.Event) -> int:
-    with Bus(cfg.bus.router_endpoint, cfg.rig, "controller") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "controller") as bus:
         node = ControllerNode(cfg, bus)
         c = cfg.controller
         log.info("controller up: rig %s, mode %s from rev %d, orders %s, μ = %g, identify %s",

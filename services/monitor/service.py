@@ -33,7 +33,7 @@ import numpy as np
 
 from common import fault_detection as fd
 from common import gear_metrics, keys, sensors
-from common.bus import Bus, Inbox, QueryInbox, SampleInbox
+from common.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus
 from common.config import Config, ConfigError
 from common.messages import (
     SEVERITY_RANK,
@@ -61,6 +61,7 @@ BASELINE_SKIP_REVS = 1  # start-up ringing of the plant (it decays e^-19 per rev
 CLEAR_REVS = 5  # quiet revolutions before an alert clears
 COMMAND_MEMORY_REVS = 256  # controller commands kept: the monitor may lag the loop
 IMAGE_ORDERS = 64  # rows of a published TFD image
+WAIT_S = 1.0  # longest wait for a block, a state or a query before looking again
 
 
 class MonitorNode:
@@ -304,8 +305,10 @@ class MonitorNode:
                     self.on_controller(msg)
                 elif isinstance(msg, AllocatorState):
                     self.on_allocator(msg)
-            for rev in self.samples.next_revolutions(timeout=0.02):
+            for rev in self.samples.next_revolutions(timeout=0):  # one block
                 self.on_revolution(rev)
+            if not self.samples.peek():
+                self.bus.wait(stop, WAIT_S)
         log.info("monitor stopped: %d alerts published, %d rejected %s, %d control "
                  "transients skipped", self.alert_pub.seq, self.samples.rejects.total
                  + self.states.rejects.total, dict(self.samples.rejects.counts
@@ -324,7 +327,7 @@ def _int_param(text: str | None) -> int | None:
 
 
 def run(cfg: Config, stop: threading.Event) -> int:
-    with Bus(cfg.bus.router_endpoint, cfg.rig, "monitor") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "monitor") as bus:
         node = MonitorNode(cfg, bus)
         log.info("monitor up: rig %s, %s + swt every revolution (hop %d), baseline %d revs, "
                  "alerts in %s", cfg.rig, cfg.monitor.kernel, cfg.monitor.hop_samples,

@@ -17,14 +17,13 @@ import time
 from dataclasses import dataclass
 
 from common import keys
-from common.bus import Bus, Inbox, QueryInbox
+from common.bus import Bus, Inbox, QueryInbox, ZenohBus
 from common.config import Config
 from common.drive_schedule import DriveSchedule
 from common.gear_plant import GearPlant
 from common.messages import ActuatorDrive, SampleBlock, SensorInfo
 
 log = logging.getLogger("meshguard.plant")
-POLL_S = 0.005
 
 
 class LockstepStarved(RuntimeError):
@@ -97,7 +96,8 @@ class PlantNode:
             self._answer_queries()
             if self.schedule.has_drive_for(rev):
                 return
-            if time.monotonic() >= deadline:
+            left = deadline - time.monotonic()
+            if left <= 0:
                 if first:
                     raise LockstepStarved(
                         f"lockstep: no actuator drive within {timeout:g} s; start the "
@@ -105,7 +105,7 @@ class PlantNode:
                 self.lockstep_timeouts += 1
                 log.warning("lockstep: no drive for rev %d within %g s; holding", rev, timeout)
                 return
-            time.sleep(POLL_S)
+            self.bus.wait(stop, left)
 
     def run(self, stop: threading.Event) -> None:
         fs = self.cfg.gear.fs_hz
@@ -151,7 +151,7 @@ def run(cfg: Config, opts: PlantOptions, stop: threading.Event) -> int:
     """Run the plant until ``opts.revs`` or ``stop``; returns a process exit code."""
     if opts.speed < 0 or not math.isfinite(opts.speed):
         raise ValueError(f"--speed {opts.speed}: must be ≥ 0 (0 = unpaced)")
-    with Bus(cfg.bus.router_endpoint, cfg.rig, "plant") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "plant") as bus:
         node = PlantNode(cfg, bus, opts)
         log.info("plant up: rig %s, scenario %s, %g Hz, %d samples/rev, blocks of %d",
                  cfg.rig, cfg.plant.scenario, cfg.gear.fs_hz, node.spr,
