@@ -12,6 +12,11 @@ complex, float16, object, …) is refused with :class:`TypeError`. A field can n
 in its metadata (``field(metadata={"wire_dtype": "<f4"})``, as ``TfdFrame.image`` does); the
 receiver always gets float64.
 
+Every number is range-checked so that nothing that passes the decoder can overflow a consumer:
+integers fit int64 (SQLite), sample indices stay below ``MAX_SAMPLE_INDEX`` = 2⁴⁸ so a block's
+revolution is below 2⁴⁴, and every ``rev`` field is at most ``MAX_REV`` = 2⁴⁵ (room for a
+consumer's look-ahead; exact in float64); forces are at most ``MAX_FORCE_N``.
+
 Exceptions (all subclasses of :class:`MessageError`, which carries a short ``reason`` used as a
 counter key)::
 
@@ -30,15 +35,27 @@ import inspect
 import math
 import re
 import time
+import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar, get_type_hints
+from typing import Any, ClassVar, Literal, TypeVar, get_type_hints
 
 import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SEVERITY_RANK = {"info": 0, "warning": 1, "alarm": 2}  # Alert.severity, least to most
+MAX_INT64 = 2**63 - 1  # every counter, seq and t_ns: fits int64 (SQLite, numpy)
+MAX_SAMPLE_INDEX = 2**48  # sample indices (a block's revolution < 2**44)
+MAX_REV = 2**45  # every revolution field
+MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.max_force_n ≤ this)
+Mode = Literal["off", "fixed", "adaptive", "safe"]
+Severity = Literal["info", "warning", "alarm"]
+AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_saturation",
+                    "watchdog", "indicator_excursion"]
+Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
+Signal = Literal["torsional", "residual"]
+Source = Literal["plant", "daq"]
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_DIM = 2**31  # bound on the product of an array's non-zero dimensions
 HEADER_KEYS = ("type", "v")  # written by encode(); no message field may be named so
@@ -80,15 +97,54 @@ def _range(name: str, value: float, lo: float, hi: float) -> None:
         raise InvalidValue(f"{name} = {value!r} outside [{lo}, {hi}]")
 
 
-def _positive(name: str, value: float) -> None:
-    _finite(name, value)
-    if not value > 0:
-        raise InvalidValue(f"{name} = {value!r} is not > 0")
+def _int_range(name: str, value: int, lo: int, hi: int) -> None:
+    if not lo <= value <= hi:
+        raise InvalidValue(f"{name} = {value!r} outside [{lo}, {hi}]")
+
+
+def _counters(msg: object, *names: str) -> None:
+    for name in names:
+        _int_range(name, getattr(msg, name), 0, MAX_INT64)
+
+
+def _rev(name: str, value: int) -> None:
+    _int_range(name, value, 0, MAX_REV)
 
 
 def _finite_values(name: str, values: dict[str, float]) -> None:
     for key, value in values.items():
         _finite(f"{name}[{key}]", value)
+
+
+def _bounded_array(name: str, arr: FloatArray, limit: float) -> None:
+    if np.max(np.abs(arr), initial=0.0) > limit:
+        raise InvalidValue(f"{name} exceeds {limit:g}")
+
+
+def _orders(orders: tuple[int, ...]) -> None:
+    if not 1 <= len(orders) <= 64 or not all(
+            isinstance(o, int) and not isinstance(o, bool) and 1 <= o <= 32768 for o in orders):
+        raise InvalidValue(f"orders = {orders!r}: 1–64 integers in [1, 32768]")
+    if len(set(orders)) != len(orders):
+        raise InvalidValue(f"orders = {orders!r} repeat an order")
+
+
+def _per_order(msg: object, names: tuple[str, ...], limit: float) -> None:
+    """Every array in ``names`` is 1-D, finite, one value per ``msg.orders``, |·| ≤ limit."""
+    n = len(msg.orders)  # type: ignore[attr-defined]
+    for name in names:
+        arr = getattr(msg, name)
+        _array_shape(name, arr, 1)
+        if arr.shape != (n,):
+            raise InvalidValue(f"{name} shape {arr.shape} does not match orders")
+        _bounded_array(name, arr, limit)
+
+
+def bounded_force(force: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """``force`` (complex amplitudes, N) with real and imaginary parts clipped to
+    ±``MAX_FORCE_N``, so a command computed from any accepted input can be sent."""
+    return (np.clip(force.real, -MAX_FORCE_N, MAX_FORCE_N)
+            + 1j * np.clip(force.imag, -MAX_FORCE_N, MAX_FORCE_N))
 
 
 def _array_shape(name: str, arr: FloatArray, ndim: int) -> None:
@@ -163,8 +219,7 @@ class Message:
         """Raise :class:`InvalidValue` if a field is out of range (subclasses extend)."""
         if not isinstance(self.rig, str) or not _RIG.fullmatch(self.rig):
             raise InvalidValue(f"rig = {self.rig!r} must match [a-z0-9-]{{1,32}}")
-        if self.seq < 0:
-            raise InvalidValue(f"seq = {self.seq} is negative")
+        _counters(self, "seq", "t_ns")
 
     def encode(self) -> bytes:
         """msgpack bytes of this message, after :meth:`check` (InvalidValue) on the values as
@@ -205,6 +260,12 @@ def _check_field(cls_name: str, name: str, value: Any, hint: Any) -> Any:
     text = str(hint)
     if hint is np.ndarray or "ndarray" in text:
         return decode_array(name, value)
+    if origin is Literal:
+        if not isinstance(value, str):
+            raise SchemaMismatch(f"{cls_name}.{name}: {type(value).__name__} is not str")
+        if value not in typing.get_args(hint):
+            raise InvalidValue(f"{name} = {value!r}: one of {list(typing.get_args(hint))}")
+        return value
     if hint is bool:
         ok = isinstance(value, bool)
     elif hint is int:
@@ -315,15 +376,15 @@ class SampleBlock(Message):
 
     def check(self) -> None:
         super().check()
-        _range("first_index", self.first_index, 0, 2**62)
         _range("fs_hz", self.fs_hz, 1.0, 1e7)
         _range("samples_per_rev", self.samples_per_rev, 16, 65536)
         _range("angle_rad", self.angle_rad, -1e12, 1e12)
         _array_shape("samples", self.samples, 2)
-        if self.samples.shape[0] != 3 or not 1 <= self.samples.shape[1] <= 65536:
+        channels, n = self.samples.shape
+        if channels != 3 or not 1 <= n <= 65536:
             raise InvalidValue(f"samples shape {self.samples.shape}, expected (3, 1…65536)")
-        if np.max(np.abs(self.samples)) > 1e7:
-            raise InvalidValue("samples exceed 1e7 m/s² (sensor fault?)")
+        _int_range("first_index", self.first_index, 0, MAX_SAMPLE_INDEX - n)
+        _bounded_array("samples", self.samples, 1e7)
 
     @property
     def n(self) -> int:
@@ -339,7 +400,7 @@ class SensorInfo(Message):
     """Reply to a ``sensor/info`` query: what the sensor node is and how it samples."""
 
     TYPE: ClassVar[str] = "sensor_info"
-    source: str  # "plant" or "daq"
+    source: Source
     fs_hz: float
     samples_per_rev: int
     block_samples: int
@@ -364,7 +425,10 @@ class SensorInfo(Message):
             _range(name, getattr(self, name), 1e-3, 10.0)
         _range("pressure_angle_deg", self.pressure_angle_deg, 0.0, 45.0)
         _range("gravity_m_per_s2", self.gravity_m_per_s2, 0.0, 100.0)
+        _int_range("teeth", self.teeth, 1, 10000)
         _range("speed_rpm", self.speed_rpm, 0.0, 60000.0)
+        _int_range("next_index", self.next_index, 0, MAX_SAMPLE_INDEX)
+        _counters(self, "late_drives", "rejected", "lockstep_timeouts")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -385,12 +449,12 @@ class ActuatorDrive(Message):
 
     def check(self) -> None:
         super().check()
-        _range("rev", self.rev, 0, 2**52)
+        _rev("rev", self.rev)
+        _int_range("command_seq", self.command_seq, -1, MAX_INT64)
         _array_shape("forces", self.forces, 2)
         if self.forces.shape[0] != 3 or not 16 <= self.forces.shape[1] <= 65536:
             raise InvalidValue(f"forces shape {self.forces.shape}, expected (3, spr)")
-        if np.max(np.abs(self.forces)) > 1e7:
-            raise InvalidValue("forces exceed 1e7 N")
+        _bounded_array("forces", self.forces, MAX_FORCE_N)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -404,45 +468,35 @@ class ControlCommand(Message):
     orders: tuple[int, ...]
     w_n: FloatArray  # (n_orders,) in-phase amplitudes, N
     v_n: FloatArray  # (n_orders,) quadrature amplitudes, N
-    mode: str
+    mode: Mode
 
     def check(self) -> None:
         super().check()
-        _range("apply_from_rev", self.apply_from_rev, 0, 2**52)
-        if not 1 <= len(self.orders) <= 64 or not all(
-                isinstance(o, int) and not isinstance(o, bool) and 1 <= o <= 32768
-                for o in self.orders):
-            raise InvalidValue(f"orders = {self.orders!r}: 1–64 integers in [1, 32768]")
-        for name in ("w_n", "v_n"):
-            arr = getattr(self, name)
-            _array_shape(name, arr, 1)
-            if arr.shape != (len(self.orders),):
-                raise InvalidValue(f"{name} shape {arr.shape} does not match orders")
-            if np.max(np.abs(arr), initial=0.0) > 1e7:
-                raise InvalidValue(f"{name} exceeds 1e7 N")
-        if self.mode not in ("off", "fixed", "adaptive", "safe"):
-            raise InvalidValue(f"mode = {self.mode!r}")
+        _rev("apply_from_rev", self.apply_from_rev)
+        _orders(self.orders)
+        _per_order(self, ("w_n", "v_n"), MAX_FORCE_N)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ControllerState(Message):
     """``control/state`` from the controller, once per revolution ``rev``.
 
-    Maps are keyed by the order as a decimal string. ``cost`` is the mean-square torsional
-    (mesh) acceleration error over the revolution, (m/s²)² (eq. 4.1); ``error_amplitude`` in
-    m/s²; ``command_w``/``command_v`` in N; ``path_re``/``path_im`` the secondary-path estimate
-    in (m/s²)/N.
+    Per-order arrays as in :class:`ControlCommand`: entry i belongs to ``orders[i]``.
+    ``cost`` is the mean-square torsional (mesh) acceleration error over the revolution,
+    (m/s²)² (eq. 4.1); ``error_amplitude`` in m/s²; ``command_w``/``command_v`` in N;
+    ``path_re``/``path_im`` the secondary-path estimate in (m/s²)/N.
     """
 
     TYPE: ClassVar[str] = "controller_state"
     rev: int
-    mode: str
+    mode: Mode
     cost: float
-    error_amplitude: dict[str, float]
-    command_w: dict[str, float]
-    command_v: dict[str, float]
-    path_re: dict[str, float]
-    path_im: dict[str, float]
+    orders: tuple[int, ...]
+    error_amplitude: FloatArray
+    command_w: FloatArray
+    command_v: FloatArray
+    path_re: FloatArray
+    path_im: FloatArray
     late: int
     rejected: int
     gaps: int
@@ -452,9 +506,12 @@ class ControllerState(Message):
 
     def check(self) -> None:
         super().check()
+        _rev("rev", self.rev)
         _range("cost", self.cost, 0.0, 1e300)
-        for name in ("error_amplitude", "command_w", "command_v", "path_re", "path_im"):
-            _finite_values(name, getattr(self, name))
+        _orders(self.orders)
+        _per_order(self, ("command_w", "command_v"), MAX_FORCE_N)
+        _per_order(self, ("error_amplitude", "path_re", "path_im"), 1e300)
+        _counters(self, "late", "rejected", "gaps")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -472,8 +529,10 @@ class AllocatorState(Message):
 
     def check(self) -> None:
         super().check()
-        _range("peak_force_n", self.peak_force_n, 0.0, math.inf)
-        _range("max_residual", self.max_residual, 0.0, math.inf)
+        _rev("rev", self.rev)
+        _range("peak_force_n", self.peak_force_n, 0.0, MAX_FORCE_N)
+        _range("max_residual", self.max_residual, 0.0, 1e300)
+        _counters(self, "rejected", "stale")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -482,8 +541,8 @@ class Alert(Message):
 
     TYPE: ClassVar[str] = "alert"
     id: str
-    kind: str  # tooth_fault, control_diverged, sensor_gap, actuator_saturation, watchdog, …
-    severity: str  # info, warning, alarm
+    kind: AlertKind
+    severity: Severity
     rev: int
     message: str
     evidence: dict[str, float]
@@ -494,8 +553,9 @@ class Alert(Message):
 
     def check(self) -> None:
         super().check()
-        if self.severity not in SEVERITY_RANK:
-            raise InvalidValue(f"severity = {self.severity!r}")
+        if not 1 <= len(self.id) <= 256:
+            raise InvalidValue(f"id of {len(self.id)} characters, expected 1–256")
+        _rev("rev", self.rev)
         _finite_values("evidence", self.evidence)
         if self.angle_deg is not None:
             _range("angle_deg", self.angle_deg, 0.0, 360.0)
@@ -504,6 +564,8 @@ class Alert(Message):
                 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
                            and math.isfinite(a) for a in self.angle_span_deg)):
             raise InvalidValue(f"angle_span_deg = {self.angle_span_deg!r}: two finite numbers")
+        if self.tooth is not None:
+            _int_range("tooth", self.tooth, 0, 9999)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -522,6 +584,7 @@ class Metrics(Message):
 
     def check(self) -> None:
         super().check()
+        _rev("rev", self.rev)
         _finite_values("values", self.values)
 
 
@@ -537,14 +600,15 @@ class TfdFrame(Message):
 
     TYPE: ClassVar[str] = "tfd_frame"
     rev: int
-    kernel: str  # "pwvd" or "swt"
-    signal: str  # "torsional" or "residual"
+    kernel: Kernel
+    signal: Signal
     order_max: float
     image: FloatArray = field(metadata={"wire_dtype": "<f4"})
 
     def check(self) -> None:
         super().check()
-        _positive("order_max", self.order_max)
+        _rev("rev", self.rev)
+        _range("order_max", self.order_max, 1e-6, 1e6)
         _array_shape("image", self.image, 2)
         if not all(1 <= n <= 4096 for n in self.image.shape):
             raise InvalidValue(f"image shape {self.image.shape}, expected (1…4096, 1…4096)")

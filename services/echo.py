@@ -16,14 +16,17 @@ from common import keys
 from common.bus import Inbox, client_config
 from common.messages import Message, MessageError, decode_any
 
+SMALL_ARRAY = 64  # arrays up to this size (per-order data, say) are printed in full
+
 
 def to_json(msg: Message, *, full: bool = False) -> dict[str, Any]:
-    """A message as a JSON-able dict; arrays become a summary unless ``full``."""
+    """A message as a JSON-able dict; arrays above ``SMALL_ARRAY`` values become a summary
+    unless ``full``."""
     out: dict[str, Any] = {"type": msg.TYPE}
     for f in dataclasses.fields(msg):
         value = getattr(msg, f.name)
         if isinstance(value, np.ndarray):
-            if full:
+            if full or value.size <= SMALL_ARRAY:
                 value = value.tolist()
             else:
                 value = {"shape": list(value.shape),

@@ -47,11 +47,13 @@ class Record:
     blocks: int = 0
 
     def amplitude(self, rev: int, order: int) -> float:
-        return self.controller[rev].error_amplitude[str(order)]
+        s = self.controller[rev]
+        return float(s.error_amplitude[s.orders.index(order)])
 
     def force_amplitude(self, rev: int, order: int) -> float:
         s = self.controller[rev]
-        return float(np.hypot(s.command_w[str(order)], s.command_v[str(order)]))
+        i = s.orders.index(order)
+        return float(np.hypot(s.command_w[i], s.command_v[i]))
 
 
 class Recorder:

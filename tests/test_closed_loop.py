@@ -73,9 +73,9 @@ def test_cracked_mesh_harmonics_fall_defect_remains(router: str, spawn: Spawn, t
                        "controller": {"control_start_rev": START}})
     rec = wait_for(lambda r: revs - 1 in r.controller, 90, recorder)
     before, after = rec.controller[START - 1], rec.controller[revs - 1]
-    for order in ("16", "32", "48"):
-        assert after.error_amplitude[order] < 0.05 * before.error_amplitude[order]
-    mesh_power = sum(before.error_amplitude[o] ** 2 / 2 for o in ("16", "32", "48"))
+    for order in (16, 32, 48):
+        assert rec.amplitude(revs - 1, order) < 0.05 * rec.amplitude(START - 1, order)
+    mesh_power = sum(rec.amplitude(START - 1, o) ** 2 / 2 for o in (16, 32, 48))
     # what remains is the defect: most of the cost, and far above the mesh harmonics' residue
     residual_rms = math.sqrt(after.cost)
     print(f"cracked: residual rms {residual_rms:.3g} m/s² = "
@@ -97,7 +97,7 @@ def test_secondary_path_phase_error(router: str, spawn: Spawn, tmp_path: Path,
                                       "identify": identify, "step_size": step}})
     rec = wait_for(lambda r: revs - 1 in r.controller, 120, recorder)
     last = rec.controller[revs - 1]
-    attenuation = db(rec.amplitude(1, 16), last.error_amplitude["16"])
+    attenuation = db(rec.amplitude(1, 16), rec.amplitude(revs - 1, 16))
     print(f"phase error {phase_deg}°, identify {identify}, μ {step}: order 16 "
           f"{attenuation:.1f} dB after {revs - 1} revolutions, diverged {last.diverged}")
     if converges:
@@ -173,7 +173,7 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
     good = ControlCommand(rig="rig1", seq=0, apply_from_rev=10**6, orders=(16,),
                           w_n=np.array([900.0]), v_n=np.array([0.0]), mode="adaptive")
     raw = good.encode()
-    bad = [b"\x93garbage", raw.replace(b"\xa1v\x01", b"\xa1v\x02"),
+    bad = [b"\x93garbage", raw.replace(b"\xa1v\x02", b"\xa1v\x01"),
            raw.replace(np.array([900.0]).tobytes(), np.array([np.nan]).tobytes()),
            raw.replace(np.array([900.0]).tobytes(), np.array([1e9]).tobytes()),
            ControlCommand(rig="rig1", seq=0, apply_from_rev=10**6, orders=(300,),
@@ -182,7 +182,7 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
                         samples_per_rev=512, angle_rad=0.0, samples=np.full((3, 64), 1e3))
     bad_blocks = [b"\xc1", block.encode().replace(np.full(1, 1e3).tobytes(),
                                                   np.full(1, np.inf).tobytes()),
-                  block.encode().replace(b"\xa1v\x01", b"\xa1v\x09")]
+                  block.encode().replace(b"\xa1v\x02", b"\xa1v\x09")]
     for payload in bad:
         cmd_pub.put(payload)
     for payload in bad_blocks:

@@ -94,8 +94,9 @@ def _control_command() -> ControlCommand:
 
 def _controller_state() -> ControllerState:
     return ControllerState(rig=RIG, seq=8, t_ns=T_NS, rev=8, mode="adaptive", cost=0.75,
-                           error_amplitude={"16": 1.5, "32": 0.25}, command_w={"16": 12.5},
-                           command_v={"16": 0.25}, path_re={"16": 1e-3}, path_im={"16": -2e-3},
+                           orders=(16, 32), error_amplitude=np.array([1.5, 0.25]),
+                           command_w=np.array([12.5, 0.0]), command_v=np.array([0.25, 0.0]),
+                           path_re=np.array([1e-3, 2e-3]), path_im=np.array([-2e-3, 0.0]),
                            late=1, rejected=0, gaps=2, clipped=False, watchdog=False,
                            diverged=False)
 
@@ -175,6 +176,8 @@ def _fields(cls: type[Message]) -> list[FieldInfo]:
         if isinstance(hint, types.UnionType):
             hint, optional = next(a for a in typing.get_args(hint) if a is not type(None)), True
         origin = typing.get_origin(hint) or hint
+        if origin is typing.Literal:
+            origin = str
         kind = {np.ndarray: "array", int: "int", float: "float", str: "str", bool: "bool",
                 dict: "dict", tuple: "tuple"}[origin]
         has_default = (f.default is not dataclasses.MISSING
@@ -239,7 +242,7 @@ def test_round_trip(cls: type[Message]) -> None:
 @pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
 def test_the_wire_map_has_the_header_and_every_field(cls: type[Message]) -> None:
     obj = _unpack(VALID[cls]().encode())
-    assert obj["type"] == cls.TYPE and obj["v"] == m.SCHEMA_VERSION == 1
+    assert obj["type"] == cls.TYPE and obj["v"] == m.SCHEMA_VERSION == 2
     assert set(obj) == {"type", "v"} | {f.name for f in dataclasses.fields(cls)}
     assert list(obj)[:5] == ["type", "v", "rig", "seq", "t_ns"]  # our encoder's order
 
@@ -373,8 +376,8 @@ finite = st.floats(-1e7, 1e7, allow_nan=False)
 @FAST
 @given(samples=st.integers(1, 300).flatmap(
            lambda b: arrays(np.float64, (3, b), elements=finite)),
-       first_index=st.integers(0, 2**62), seq=st.integers(0, 2**64 - 1),
-       t_ns=st.integers(-(2**63), 2**64 - 1), fs_hz=st.floats(1.0, 1e7),
+       first_index=st.integers(0, 2**48 - 300), seq=st.integers(0, 2**63 - 1),
+       t_ns=st.integers(0, 2**63 - 1), fs_hz=st.floats(1.0, 1e7),
        samples_per_rev=st.integers(16, 65536), angle_rad=st.floats(-1e12, 1e12))
 def test_any_valid_sample_block_round_trips_exactly(
         samples: np.ndarray, first_index: int, seq: int, t_ns: int, fs_hz: float,
@@ -446,7 +449,7 @@ def _hand_packed_sample_block(samples: np.ndarray, seq: int) -> bytes:
                             ("dtype", s("<f8")))),
         ("angle_rad", f64(math.pi)), ("samples_per_rev", u64(512)), ("fs_hz", f32(5120.0)),
         ("first_index", u64(256)), ("t_ns", u64(T_NS)), ("seq", u64(seq)), ("rig", s(RIG)),
-        ("v", u64(1)), ("type", s("sample_block")))
+        ("v", u64(m.SCHEMA_VERSION)), ("type", s("sample_block")))
 
 
 def test_a_sample_block_packed_like_a_c_writer_decodes() -> None:
@@ -600,7 +603,8 @@ def _array_cases(cls: type[Message], name: str) -> list[Any]:
 def _range_cases(cls: type[Message]) -> list[Any]:
     """Out-of-range values that check() enforces (→ InvalidValue)."""
     table: dict[type[Message], list[tuple[str, Any]]] = {
-        SampleBlock: [("first_index", -1), ("first_index", 2**62 + 1), ("fs_hz", 0.5),
+        SampleBlock: [("first_index", -1), ("first_index", 2**62), ("first_index", 2**48 - 63),
+                      ("fs_hz", 0.5),
                       ("fs_hz", 1.1e7), ("samples_per_rev", 15), ("samples_per_rev", 65537),
                       ("angle_rad", 2e12), ("angle_rad", -2e12)],
         SensorInfo: [("fs_hz", 0.0), ("samples_per_rev", 8), ("block_samples", 0),
@@ -609,23 +613,35 @@ def _range_cases(cls: type[Message]) -> list[Any]:
                      ("pitch_radius_m", 11.0), ("pressure_angle_deg", -1.0),
                      ("pressure_angle_deg", 46.0), ("gravity_m_per_s2", -9.81),
                      ("gravity_m_per_s2", 101.0), ("speed_rpm", -1.0),
-                     ("speed_rpm", 60001.0)],
-        ActuatorDrive: [("rev", -1), ("rev", 2**52 + 1)],
-        ControlCommand: [("apply_from_rev", -1), ("orders", []), ("orders", [0, 32]),
-                         ("orders", [16, 32769]), ("orders", [16, "a"]), ("orders", [16, True]),
-                         ("orders", [16]), ("mode", "turbo")],
-        ControllerState: [("cost", -1.0)],
-        AllocatorState: [("peak_force_n", -1.0), ("max_residual", -1e-9)],
-        Alert: [("severity", "panic"), ("angle_span_deg", [1.0]),
+                     ("speed_rpm", 60001.0), ("teeth", 0), ("teeth", 10001),
+                     ("next_index", -1), ("next_index", 2**48 + 1), ("late_drives", -1),
+                     ("rejected", 2**63), ("lockstep_timeouts", -1), ("source", "sim")],
+        ActuatorDrive: [("rev", -1), ("rev", 2**45 + 1), ("command_seq", -2),
+                        ("command_seq", 2**63)],
+        ControlCommand: [("apply_from_rev", -1), ("apply_from_rev", 2**45 + 1), ("orders", []),
+                         ("orders", [0, 32]), ("orders", [16, 32769]), ("orders", [16, "a"]),
+                         ("orders", [16, True]), ("orders", [16]), ("orders", [16, 16]),
+                         ("mode", "turbo"), ("mode", "Adaptive")],
+        ControllerState: [("cost", -1.0), ("rev", -1), ("rev", 2**45 + 1), ("late", -1),
+                          ("rejected", 2**63), ("gaps", -1), ("mode", "turbo"),
+                          ("orders", [16]), ("orders", [16, 32, 48]), ("orders", [16, 16])],
+        AllocatorState: [("peak_force_n", -1.0), ("peak_force_n", 1.1e7),
+                         ("max_residual", -1e-9), ("rev", -1), ("rev", 2**45 + 1),
+                         ("rejected", -1), ("stale", 2**63)],
+        Alert: [("severity", "panic"), ("kind", "nonsense"), ("rev", -1), ("rev", 2**45 + 1),
+                ("tooth", -1), ("tooth", 10000), ("id", ""), ("id", "x" * 257),
+                ("angle_span_deg", [1.0]),
                 ("angle_span_deg", [1.0, 2.0, 3.0]), ("angle_span_deg", ["a", "b"]),
                 ("angle_span_deg", [True, 150.0]), ("angle_span_deg", [120.0, False]),
                 ("angle_deg", -0.5), ("angle_deg", 360.5)],
-        TfdFrame: [("order_max", 0.0), ("order_max", -64.0)],
+        Metrics: [("rev", -1), ("rev", 2**45 + 1)],
+        TfdFrame: [("order_max", 0.0), ("order_max", -64.0), ("order_max", 2e6),
+                   ("kernel", "fft"), ("signal", "raw"), ("rev", 2**45 + 1)],
     }
     out: list[Any] = [(f"{name}={value!r}", _set(name, value), InvalidValue)
                       for name, value in table.get(cls, [])]
     arrays_too_big = {SampleBlock: ("samples", 2e7), ActuatorDrive: ("forces", -2e7),
-                      ControlCommand: ("w_n", 2e7)}
+                      ControlCommand: ("w_n", 2e7), ControllerState: ("command_v", -2e7)}
     if cls in arrays_too_big:
         name, value = arrays_too_big[cls]
         out.append((f"{name}-too-big", _edit_array(name, _element(value)), InvalidValue))
@@ -637,9 +653,11 @@ def _range_cases(cls: type[Message]) -> list[Any]:
     if cls is ActuatorDrive:
         out.append(("forces=(3,15)", _edit_array("forces", _resize(lambda s: (3, 15))),
                     InvalidValue))
-    if cls is ControlCommand:
-        out += [(f"{name}-shape!=orders", _edit_array(name, _resize(lambda s: (3,))),
-                 InvalidValue) for name in ("w_n", "v_n")]
+    per_order = {ControlCommand: ("w_n", "v_n"),
+                 ControllerState: ("error_amplitude", "command_w", "command_v", "path_re",
+                                   "path_im")}
+    out += [(f"{name}-shape!=orders", _edit_array(name, _resize(lambda s: (3,))), InvalidValue)
+            for name in per_order.get(cls, ())]
     if cls is TfdFrame:
         out += [(f"image={shape}", _edit_array("image", _resize(lambda s, shape=shape: shape)),
                  InvalidValue) for shape in ((4097, 1), (1, 4097), (0, 8), (8, 0))]
@@ -654,7 +672,7 @@ def _cases(cls: type[Message]) -> list[Any]:
     cases: list[Any] = [("valid", lambda obj: None, None)]
     # Header.
     cases += [(f"v={v!r}", _set("v", v), SchemaMismatch)
-              for v in (0, 2, -1, 2**64 - 1, "1", None, [1], b"\x01", True, 1.0, {"v": 1})]
+              for v in (0, 1, 3, -1, 2**64 - 1, "2", None, [2], b"\x02", True, 2.0, {"v": 2})]
     bad_types: tuple[Any, ...] = (other_type, "", cls.TYPE.upper(), cls.TYPE.encode(), 1, None,
                                   [])
     cases += [(f"type={t!r}", _set("type", t), SchemaMismatch) for t in bad_types]
@@ -663,7 +681,9 @@ def _cases(cls: type[Message]) -> list[Any]:
               ("extra-nil", _set("extra", None), SchemaMismatch),
               ("extra-bin-key", _set(b"rig", RIG), SchemaMismatch),  # type: ignore[arg-type]
               ("extra-V", _set("V", 1), SchemaMismatch)]
-    cases += [(f"seq={s}", _set("seq", s), InvalidValue) for s in (-1, -(2**63))]
+    cases += [(f"seq={s}", _set("seq", s), InvalidValue) for s in (-1, -(2**63), 2**63)]
+    cases += [(f"t_ns={t}", _set("t_ns", t), InvalidValue) for t in (-1, 2**63, 2**64 - 1)]
+    cases += [(f"seq={s}-ok", _set("seq", s), None) for s in (0, 2**63 - 1)]
     cases += [(f"rig={r!r}", _set("rig", r), InvalidValue)
               for r in ("", "x" * 33, "Rig-1", "rig_1", "rig 1", "*", "rig-1\n", "rïg", "rig/1")]
     cases += [(f"rig={r!r}", _set("rig", r), None) for r in ("x" * 32, "0", "-", "a-b-9")]
@@ -826,7 +846,8 @@ def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value:
           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(data=st.data(), value=OBJECTS)
 def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
-    cls = data.draw(st.sampled_from([SampleBlock, ActuatorDrive, ControlCommand, TfdFrame]))
+    cls = data.draw(st.sampled_from([SampleBlock, ActuatorDrive, ControlCommand,
+                                     ControllerState, TfdFrame]))
     obj = _wire_map(cls)
     name = data.draw(st.sampled_from([f.name for f in _fields(cls) if f.kind == "array"]))
     part = data.draw(st.sampled_from(["dtype", "shape", "data", "extra"]))
@@ -915,7 +936,7 @@ def test_inbox_decode_passes_valid_messages() -> None:
 
 def test_inbox_decode_counts_rejects_by_reason() -> None:
     inbox = Inbox("test")
-    wrong_v = _pack({**_wire_map(SampleBlock), "v": 2})
+    wrong_v = _pack({**_wire_map(SampleBlock), "v": 1})
     nan = _pack({**_wire_map(SampleBlock), "fs_hz": math.nan})
     for payload in (b"\xc1", b"", wrong_v, wrong_v, nan):
         assert inbox.decode(_received(payload), SampleBlock) is None
@@ -969,7 +990,9 @@ def test_inbox_tracks_seq_per_key_and_message_type() -> None:
     ctrl = [dataclasses.replace(_controller_state(), seq=s) for s in (0, 1, 2)]
     alloc = [dataclasses.replace(_allocator_state(), seq=s) for s in (0, 1)]
     for msg in (ctrl[0], alloc[0], ctrl[1], alloc[1], ctrl[2]):
-        assert inbox.decode_one_of(_received(msg, key), both) == msg
+        got = inbox.decode_one_of(_received(msg, key), both)
+        assert got is not None
+        _assert_equal_messages(msg, got)
     assert inbox.rejects.total == 0 and inbox.seq.gaps == 0
     assert inbox.decode_one_of(_received(_metrics(), key), both) is None  # not one of both
     assert inbox.decode_one_of(_received(alloc[1], key), both) is None  # repeat

@@ -202,13 +202,15 @@ def test_bad_input_on_every_monitor_topic_is_counted(
     good_block = SampleBlock(rig="rig1", seq=0, first_index=0, fs_hz=5120.0,
                              samples_per_rev=512, angle_rad=0.0, samples=np.zeros((3, 64)))
     for topic, payloads in (
-            (keys.SENSOR_ACCEL, [b"\x00\x01", good_block.encode().replace(b"\xa1v\x01",
+            (keys.SENSOR_ACCEL, [b"\x00\x01", good_block.encode().replace(b"\xa1v\x02",
                                                                         b"\xa1v\x07")]),
             (keys.CONTROL_STATE, [b"\xc1", json.dumps({"type": "controller_state"}).encode(),
                                   ControllerState(
                                       rig="rig1", seq=0, rev=1, mode="adaptive", cost=1.0,
-                                      error_amplitude={}, command_w={}, command_v={},
-                                      path_re={}, path_im={}, late=0, rejected=0, gaps=0,
+                                      orders=(16,), error_amplitude=np.zeros(1),
+                                      command_w=np.zeros(1), command_v=np.zeros(1),
+                                      path_re=np.zeros(1), path_im=np.zeros(1), late=0,
+                                      rejected=0, gaps=0,
                                       clipped=False, watchdog=False, diverged=False)
                                   .encode().replace(b"\xa4cost\xcb", b"\xa4cosx\xcb")])):
         pub = client.declare_publisher(keys.topic("rig1", topic))

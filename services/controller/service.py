@@ -31,7 +31,7 @@ from common import keys, sensors
 from common.allocation import max_force_ratio
 from common.bus import Bus, Inbox, SampleInbox, ZenohBus
 from common.config import Config
-from common.messages import AllocatorState, ControlCommand, ControllerState
+from common.messages import AllocatorState, ControlCommand, ControllerState, bounded_force
 from common.revolution import Revolution
 
 log = logging.getLogger("meshguard.controller")
@@ -127,6 +127,7 @@ class ControllerNode:
                                             theta_start=r.angle_rad)
         cost = hc.revolution_cost(error)
         mode, command = self.command_for(r.rev, coeffs, cost)
+        command = bounded_force(command)  # whatever the input, the command can be sent
         apply_from = r.rev + 1 + self.cfg.controller.delay_revs
         if self.inbox.backlog_samples() > self.cfg.controller.delay_revs * self.spr:
             # samples of revolution apply_from are already waiting: the command is late
@@ -134,14 +135,10 @@ class ControllerNode:
         self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
                           w_n=command.real.copy(), v_n=-command.imag, mode=mode)
         g_hat = self.state.g_hat
-        key = [str(o) for o in self.orders]
         self.state_pub.send(
-            ControllerState, rev=r.rev, mode=mode, cost=cost,
-            error_amplitude=dict(zip(key, map(float, np.abs(coeffs)), strict=True)),
-            command_w=dict(zip(key, map(float, command.real), strict=True)),
-            command_v=dict(zip(key, map(float, -command.imag), strict=True)),
-            path_re=dict(zip(key, map(float, g_hat.real), strict=True)),
-            path_im=dict(zip(key, map(float, g_hat.imag), strict=True)),
+            ControllerState, rev=r.rev, mode=mode, cost=cost, orders=self.orders,
+            error_amplitude=np.abs(coeffs), command_w=command.real.copy(),
+            command_v=-command.imag, path_re=g_hat.real.copy(), path_im=g_hat.imag.copy(),
             late=self.late, rejected=self.inbox.rejects.total,
             gaps=self.inbox.lost,
             clipped=bool(self.watch.limited_revs > 0), watchdog=self.watchdog,

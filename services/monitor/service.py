@@ -137,9 +137,7 @@ class MonitorNode:
 
     # -- control/state ----------------------------------------------------------------------
     def on_controller(self, s: ControllerState) -> None:
-        orders = sorted(s.command_w, key=int)
-        self.commands[s.rev] = np.array([complex(s.command_w[o], -s.command_v[o])
-                                         for o in orders])
+        self.commands[s.rev] = s.command_w - 1j * s.command_v
         for old in [r for r in self.commands if r < s.rev - COMMAND_MEMORY_REVS]:
             del self.commands[old]
         self._flag("control_diverged", s.diverged, s.rev, "alarm",
