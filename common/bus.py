@@ -21,7 +21,7 @@ import os
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
@@ -36,8 +36,10 @@ from .messages import (
     SchemaMismatch,
     decode,
     decode_any,
+    new_epoch,
+    process_epoch,
 )
-from .revolution import AssemblerState, Revolution, feed
+from .revolution import AssemblerState, Revolution, feed, restart
 
 log = logging.getLogger("meshguard.bus")
 M = TypeVar("M", bound=Message)
@@ -135,27 +137,45 @@ class Rejects:
 
 
 class SeqTracker:
-    """Per-key sequence check: gaps are counted, repeats and regressions rejected as stale.
+    """Sequence check per stream (a key and message type) and publisher epoch.
 
-    The first ``seq`` seen on a key is accepted whatever it is, with no gap counted. After
-    that a ``seq`` of 0 after a higher one is taken as the publisher restarting (accepted, no
-    gap); any other ``seq`` not above the last accepted one, a repeated 0 included, is stale.
+    Every (stream, epoch) has its own counter. The first ``seq`` of an epoch not seen before
+    is accepted whatever it is (a publisher that started, or one joined mid-stream), with no
+    gap counted; after that ``seq > last + 1`` counts the missing ones as gaps and
+    ``seq ≤ last`` is stale. So a restart (a new epoch) is taken at once, a replayed message
+    of a known epoch is stale, and a forged huge ``seq`` only advances the forger's own
+    epoch, never the real publisher's. The ``EPOCHS_KEPT`` most recent epochs of each stream
+    are remembered; an older one counts as new again.
     """
 
-    def __init__(self) -> None:
-        self.last: dict[str, int] = {}
-        self.gaps = 0
+    EPOCHS_KEPT = 4
 
-    def accept(self, key: str, seq: int) -> bool:
-        """Whether ``seq`` is new on ``key`` (then it becomes the last one); False if stale."""
-        last = self.last.get(key)
-        restart = seq == 0 and last is not None and last > 0
-        if last is not None and seq <= last and not restart:
+    def __init__(self) -> None:
+        self.streams: dict[str, OrderedDict[int, int]] = {}  # stream → epoch → last seq
+        self.gaps = 0
+        self.new_epochs = 0  # epochs that joined a stream after its first one
+
+    def accept(self, stream: str, epoch: int, seq: int) -> bool:
+        """Whether ``seq`` of ``epoch`` is new on ``stream`` (it becomes the last); False if
+        stale."""
+        epochs = self.streams.setdefault(stream, OrderedDict())
+        last = epochs.get(epoch)
+        if last is not None and seq <= last:
             return False
-        if last is not None and seq > last + 1:
+        if last is None:
+            self.new_epochs += bool(epochs)
+        elif seq > last + 1:
             self.gaps += seq - last - 1
-        self.last[key] = seq
+        epochs[epoch] = seq
+        epochs.move_to_end(epoch)
+        while len(epochs) > self.EPOCHS_KEPT:
+            epochs.popitem(last=False)
         return True
+
+    def last(self, stream: str, epoch: int) -> int | None:
+        """The last ``seq`` accepted from ``epoch`` on ``stream``, if any."""
+        epochs = self.streams.get(stream)
+        return None if epochs is None else epochs.get(epoch)
 
 
 class Inbox:
@@ -202,31 +222,32 @@ class Inbox:
                 return
 
     def decode(self, item: Received, cls: type[M], *, check_seq: bool = True) -> M | None:
-        """Validate ``item`` as ``cls``; on failure count and log the reason, return None."""
-        msg = self._accept(item, lambda payload: decode(payload, cls), check_seq)
+        """Validate ``item`` as ``cls`` (its ``rig`` the key's, its ``seq`` new for its
+        epoch); on failure count and log the reason, return None."""
+        msg = self._accept(item, lambda: decode(item.payload, cls, key=item.key), check_seq)
         return msg if msg is None or isinstance(msg, cls) else None
 
     def decode_one_of(self, item: Received, classes: tuple[type[Message], ...]
                       ) -> Message | None:
         """Like :meth:`decode` for a topic that carries several message types."""
-        def parse(payload: bytes) -> Message:
-            msg = decode_any(payload)
+        def parse() -> Message:
+            msg = decode_any(item.payload, key=item.key)
             if not isinstance(msg, classes):
                 raise SchemaMismatch(f"unexpected message type {msg.TYPE!r}")
             return msg
         return self._accept(item, parse, True)
 
-    def _accept(self, item: Received, parse: Callable[[bytes], Message], check_seq: bool
+    def _accept(self, item: Received, parse: Callable[[], Message], check_seq: bool
                 ) -> Message | None:
         try:
-            msg = parse(item.payload)
+            msg = parse()
         except MessageError as exc:
             self.rejects.add(exc.reason, f"{item.key}: {exc}")
             return None
-        stream = f"{item.key}#{msg.TYPE}"  # one publisher per key and message type
-        if check_seq and not self.seq.accept(stream, msg.seq):
-            self.rejects.add("stale", f"{item.key}: seq {msg.seq} not after "
-                                      f"{self.seq.last[stream]}")
+        stream = f"{item.key}#{msg.TYPE}"  # the two publishers of control/state are apart
+        if check_seq and not self.seq.accept(stream, msg.epoch, msg.seq):
+            self.rejects.add("stale", f"{item.key}: seq {msg.seq} of epoch {msg.epoch:x} not "
+                                      f"after {self.seq.last(stream, msg.epoch)}")
             return None
         return msg
 
@@ -271,13 +292,20 @@ class QueryInbox:
 
 
 class SampleInbox(Inbox):
-    """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions."""
+    """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
+
+    A block of another epoch than the last one (the sensor node restarted, its indices
+    counting from 0 again) starts the assembly afresh (:func:`revolution.restart`, counted in
+    ``restarts``) instead of being ignored until it passes the old index.
+    """
 
     def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096) -> None:
         super().__init__(service, maxsize)
         self.samples_per_rev = samples_per_rev
         self.assembler = AssemblerState(samples_per_rev)
         self.last_block_samples = 0
+        self.epoch: int | None = None  # of the stream being assembled
+        self.restarts = 0
 
     def backlog_samples(self) -> int:
         """Samples waiting in the queue (approximate: block size from the last block)."""
@@ -292,13 +320,25 @@ class SampleInbox(Inbox):
         """Take one block, waiting up to ``timeout`` s (0: only if one is already there);
         return the revolutions it completed."""
         item = self.get(timeout)
-        block = None if item is None else self.decode(item, SampleBlock)
+        return [] if item is None else self.revolutions_of(item)
+
+    def revolutions_of(self, item: Received) -> list[Revolution]:
+        """Validate ``item`` as a block and return the revolutions it completed."""
+        block = self.decode(item, SampleBlock)
         if block is None:
             return []
         if block.samples_per_rev != self.samples_per_rev:
             self.rejects.add("value", f"samples_per_rev {block.samples_per_rev}, configured "
                                       f"{self.samples_per_rev}")
             return []
+        if block.epoch != self.epoch:
+            if self.epoch is not None:
+                self.restarts += 1
+                log.info("%s: a new sensor stream (epoch %x after %x): revolutions are "
+                         "assembled afresh from index %d", self.rejects.service, block.epoch,
+                         self.epoch, block.first_index)
+                self.assembler = restart(self.assembler)
+            self.epoch = block.epoch
         self.last_block_samples = block.n
         return feed(self.assembler, block.first_index, block.angle_rad, block.samples)
 
@@ -310,16 +350,18 @@ class Sink(Protocol):
 
 
 class NumberedPublisher:
-    """Builds messages with this publisher's rig and next ``seq`` and puts them."""
+    """Builds messages with this publisher's rig, epoch (default: the process's) and next
+    ``seq`` and puts them."""
 
-    def __init__(self, sink: Sink, rig: str) -> None:
+    def __init__(self, sink: Sink, rig: str, epoch: int | None = None) -> None:
         self._sink = sink
         self.rig = rig
+        self.epoch = process_epoch() if epoch is None else epoch
         self.seq = 0
 
     def build(self, cls: type[M], **fields: Any) -> M:
-        """A message stamped with this publisher's rig and next ``seq`` (not yet sent)."""
-        return cls(rig=self.rig, seq=self.seq, **fields)
+        """A message stamped with this publisher's rig, epoch and next ``seq`` (not sent)."""
+        return cls(rig=self.rig, epoch=self.epoch, seq=self.seq, **fields)
 
     def put(self, msg: Message) -> None:
         """Send a message from :meth:`build`; the next one gets the next ``seq``."""
@@ -345,6 +387,7 @@ class Bus(Protocol):
 
     rig: str
     service: str
+    epoch: int  # of every message this bus publishes: drawn afresh for each bus
 
     def publisher(self, topic: str, *, control: bool) -> NumberedPublisher: ...
     def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None: ...
@@ -366,11 +409,13 @@ class Bus(Protocol):
 
 
 class _Wiring:
-    """What both implementations share: rig, service, the wake-up, the context manager."""
+    """What both implementations share: rig, service, epoch, the wake-up, the context
+    manager."""
 
     def __init__(self, rig: str, service: str) -> None:
         self.rig = keys.check_rig(rig)
         self.service = service
+        self.epoch = new_epoch()
         self.wakeup = Wakeup()
 
     def _attach(self, inbox: Inbox | QueryInbox) -> None:
@@ -437,7 +482,7 @@ class ZenohBus(_Wiring):
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.DROP)
         self._declared.append(pub)
-        return NumberedPublisher(pub, self.rig)
+        return NumberedPublisher(pub, self.rig, self.epoch)
 
     def queryable(self, topic: str, inbox: QueryInbox) -> None:
         self._attach(inbox)
@@ -458,6 +503,18 @@ class ZenohBus(_Wiring):
                 err = reply.err
                 out.append(Reply("", err.payload.to_bytes() if err else b"", False))
         return out
+
+
+def reply_on(query: Query, key: str, payload: bytes) -> bool:
+    """Reply on ``key`` if the query accepts it (``key`` intersects the query's key
+    expression), else on the query's own key expression; False if neither was accepted."""
+    for target in (key, query.key_expr):
+        try:
+            query.reply(target, payload)
+            return True
+        except zenoh.ZError:
+            continue
+    return False
 
 
 def open_session(endpoint: str) -> zenoh.Session:
@@ -572,7 +629,7 @@ class MemoryBus(_Wiring):
 
     def publisher(self, topic: str, *, control: bool) -> NumberedPublisher:
         return NumberedPublisher(_MemorySink(self.network, keys.topic(self.rig, topic)),
-                                 self.rig)
+                                 self.rig, self.epoch)
 
     def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
         self._attach(inbox)

@@ -16,7 +16,7 @@ ACTUATOR_DRIVE = "actuator/drive"
 CONTROL_COMMAND = "control/command"
 CONTROL_STATE = "control/state"
 MONITOR_ALERTS = "monitor/alerts"
-MONITOR_ALERT_HISTORY = "monitor/alerts/history"
+MONITOR_ALERT_HISTORY = "monitor/alerts/history"  # queryable .../history/**, replies below it
 MONITOR_TFD = "monitor/tfd"
 MONITOR_METRICS = "monitor/metrics"
 
@@ -31,6 +31,12 @@ def check_rig(rig: str) -> str:
 def topic(rig: str, name: str) -> str:
     """``meshguard/<rig>/<name>``, e.g. ``topic("rig1", SENSOR_ACCEL)``."""
     return f"{ROOT}/{check_rig(rig)}/{name}"
+
+
+def history_reply(rig: str, index: int) -> str:
+    """``meshguard/<rig>/monitor/alerts/history/<index>``: the key of the ``index``-th reply
+    to a history query (distinct keys, so zenoh's default consolidation keeps every reply)."""
+    return f"{topic(rig, MONITOR_ALERT_HISTORY)}/{index}"
 
 
 def alive(rig: str, service: str = "*", pid: int | None = None) -> str:

@@ -1,8 +1,10 @@
 """Every message that crosses a process boundary, with its fields, units and validation.
 
 A message is a msgpack map. Every map carries the header ``type`` (str), ``v`` (schema
-version, int), ``rig`` (str), ``seq`` (per-publisher counter from 0) and ``t_ns`` (publisher's
-wall clock, ns since the Unix epoch). Sample arrays travel as a map
+version, int), ``rig`` (str, equal to the key's rig), ``epoch`` (the publisher's session: a
+random id drawn when it starts, so a restart is a new epoch), ``seq`` (per-publisher counter
+from 0 within its epoch) and ``t_ns`` (publisher's wall clock, ns since the Unix epoch).
+Sample arrays travel as a map
 ``{"dtype": "<f8", "shape": [...], "data": <raw little-endian bytes, C order>}``, never as lists
 of floats. ``docs/wire-format.md`` describes the same bytes for writers in other languages.
 
@@ -24,16 +26,19 @@ counter key)::
     ├── MalformedMessage   not msgpack, not a map, or trailing bytes
     ├── SchemaMismatch     wrong ``type`` or ``v``, missing or unknown field, wrong field type
     └── InvalidValue       non-finite number, wrong array shape or dtype, value out of range
+        └── WrongRig       the body's ``rig`` is not the rig of the key it came on
 
-``decode(data, cls)`` never raises anything else, whatever the bytes.
+``decode(data, cls, key=...)`` never raises anything else, whatever the bytes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import re
+import secrets
 import time
 import typing
 from dataclasses import dataclass, field
@@ -43,9 +48,11 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
+from . import keys
+
 SCHEMA_VERSION = 2
 SEVERITY_RANK = {"info": 0, "warning": 1, "alarm": 2}  # Alert.severity, least to most
-MAX_INT64 = 2**63 - 1  # every counter, seq and t_ns: fits int64 (SQLite, numpy)
+MAX_INT64 = 2**63 - 1  # every counter, seq, epoch and t_ns: fits int64 (SQLite, numpy)
 MAX_SAMPLE_INDEX = 2**48  # sample indices (a block's revolution < 2**44)
 MAX_REV = 2**45  # every revolution field
 MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.max_force_n ≤ this)
@@ -82,8 +89,23 @@ class InvalidValue(MessageError):
     reason = "value"
 
 
+class WrongRig(InvalidValue):
+    reason = "rig"
+
+
 def now_ns() -> int:
     return time.time_ns()
+
+
+def new_epoch() -> int:
+    """A fresh publisher epoch: a random id in [1, 2⁶³ − 1]."""
+    return 1 + secrets.randbelow(MAX_INT64)
+
+
+@functools.cache
+def process_epoch() -> int:
+    """This process's epoch, drawn on first use: the default ``epoch`` of a message."""
+    return new_epoch()
 
 
 def _finite(name: str, value: float) -> None:
@@ -205,6 +227,7 @@ class Message:
 
     TYPE: ClassVar[str] = ""
     rig: str
+    epoch: int = field(default_factory=process_epoch)
     seq: int
     t_ns: int = field(default_factory=now_ns)
 
@@ -219,6 +242,7 @@ class Message:
         """Raise :class:`InvalidValue` if a field is out of range (subclasses extend)."""
         if not isinstance(self.rig, str) or not _RIG.fullmatch(self.rig):
             raise InvalidValue(f"rig = {self.rig!r} must match [a-z0-9-]{{1,32}}")
+        _int_range("epoch", self.epoch, 1, MAX_INT64)
         _counters(self, "seq", "t_ns")
 
     def encode(self) -> bytes:
@@ -303,9 +327,21 @@ def _unpack(data: bytes) -> dict[str, Any]:
     return obj
 
 
-def decode(data: bytes, cls: type[M]) -> M:
-    """Decode and validate bytes as a ``cls`` message, raising only :class:`MessageError`."""
-    return from_map(_unpack(data), cls)
+def decode(data: bytes, cls: type[M], *, key: str | None = None) -> M:
+    """Decode and validate bytes as a ``cls`` message, raising only :class:`MessageError`.
+    With ``key`` (the zenoh key it came on) the body's ``rig`` must be the key's rig
+    (:class:`WrongRig`)."""
+    return from_map(_unpack(data), cls, key=key)
+
+
+def check_rig(msg: Message, key: str) -> None:
+    """:class:`WrongRig` unless ``key`` is ``meshguard/<msg.rig>/...``."""
+    try:
+        rig, _ = keys.parse(key)
+    except ValueError as exc:
+        raise WrongRig(str(exc)) from None
+    if rig != msg.rig:
+        raise WrongRig(f"rig = {msg.rig!r} in a message on {key!r} (rig {rig!r})")
 
 
 @dataclass(frozen=True)
@@ -313,7 +349,7 @@ class _Schema:
     fields: tuple[dataclasses.Field[Any], ...]
     hints: dict[str, Any]
     names: frozenset[str]
-    required: frozenset[str]  # fields without a default, and the header's t_ns
+    required: frozenset[str]  # fields without a default, and the header's epoch and t_ns
 
 
 _SCHEMAS: dict[type, _Schema] = {}
@@ -326,12 +362,12 @@ def _schema(cls: type[Message]) -> _Schema:
         required = {f.name for f in fields if f.default is dataclasses.MISSING
                     and f.default_factory is dataclasses.MISSING}
         _SCHEMAS[cls] = _Schema(fields, get_type_hints(cls), frozenset(f.name for f in fields),
-                                frozenset(required | {"t_ns"}))
+                                frozenset(required | {"t_ns", "epoch"}))
     return _SCHEMAS[cls]
 
 
-def from_map(obj: dict[str, Any], cls: type[M]) -> M:
-    """Validate a decoded map as a ``cls`` message."""
+def from_map(obj: dict[str, Any], cls: type[M], *, key: str | None = None) -> M:
+    """Validate a decoded map as a ``cls`` message (from ``key``, if given: see decode)."""
     if not isinstance(obj.get("type"), str) or obj["type"] != cls.TYPE:
         raise SchemaMismatch(f"type = {obj.get('type')!r}, expected {cls.TYPE!r}")
     v = obj.get("v")
@@ -352,6 +388,8 @@ def from_map(obj: dict[str, Any], cls: type[M]) -> M:
     except (TypeError, ValueError) as exc:
         raise SchemaMismatch(f"{cls.TYPE}: {exc}") from None
     msg.check()
+    if key is not None:
+        check_rig(msg, key)
     return msg
 
 
@@ -537,7 +575,8 @@ class AllocatorState(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Alert(Message):
-    """``monitor/alerts``: one alert. ``id`` is unique per rig and stable across restarts."""
+    """``monitor/alerts``: one alert. ``id`` is unique per rig, across restarts too (it
+    carries the monitor's epoch)."""
 
     TYPE: ClassVar[str] = "alert"
     id: str
@@ -623,11 +662,11 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 BY_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 
 
-def decode_any(data: bytes) -> Message:
+def decode_any(data: bytes, *, key: str | None = None) -> Message:
     """Decode a message of any known type (dispatch on its ``type`` field)."""
     obj = _unpack(data)
     name = obj.get("type")
     cls = BY_TYPE.get(name) if isinstance(name, str) else None
     if cls is None:
         raise SchemaMismatch(f"unknown message type {obj.get('type')!r}")
-    return from_map(obj, cls)
+    return from_map(obj, cls, key=key)

@@ -36,6 +36,13 @@ class AssemblerState:
     dropped: int = 0  # revolutions that can no longer be completed (samples lost)
 
 
+def restart(state: AssemblerState) -> AssemblerState:
+    """The state for a new stream (the sensor node restarted: its indices count from 0
+    again): the partial revolutions are dropped (counted), numbering starts afresh."""
+    return AssemblerState(state.samples_per_rev, state.channels,
+                          dropped=state.dropped + len(state.partial))
+
+
 def feed(state: AssemblerState, first_index: int, angle_rad: float, samples: FloatArray
          ) -> list[Revolution]:
     """Add one block (channels, B) starting at sample ``first_index`` with shaft angle

@@ -43,28 +43,38 @@ def follow(endpoint: str, rig: str, *, severity: str, as_json: bool, stop: threa
 
 def history(endpoint: str, rig: str, *, from_rev: int | None, to_rev: int | None,
             severity: str, as_json: bool, timeout: float, out: TextIO = sys.stdout) -> int:
-    """Print the stored alerts; exit code 1 if no monitor answered."""
+    """Print the stored alerts (one reply per alert, each on its own key below
+    ``monitor/alerts/history/``). Exit code 1 if the monitor refused the query or no monitor of
+    the rig is alive: with a live monitor, no reply means no stored alerts."""
     params = ";".join(f"{k}={v}" for k, v in (("from_rev", from_rev), ("to_rev", to_rev),
                                               ("severity", severity)) if v is not None)
-    selector = f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}?{params}"
-    answered = False
+    selector = f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}/**?{params}"
+    refused = False
+    alerts = []
     with zenoh.open(client_config(endpoint, connect_timeout_ms=int(timeout * 1000))) as session:
-        alerts = []
         for reply in session.get(selector, timeout=timeout):
             if reply.ok is None:
                 err = reply.err
                 text = err.payload.to_bytes().decode(errors="replace") if err else "no reply"
                 print(f"meshguard alerts: {text}", file=sys.stderr)
+                refused = True
                 continue
-            answered = True
             try:
-                alerts.append(decode(reply.ok.payload.to_bytes(), Alert))
+                alerts.append(decode(reply.ok.payload.to_bytes(), Alert,
+                                     key=str(reply.ok.key_expr)))
             except MessageError as exc:
                 print(f"meshguard alerts: bad reply: {exc}", file=sys.stderr)
-    if not answered and not alerts:
-        print(f"meshguard alerts: no stored alerts for rig {rig!r} (is the monitor running?)",
+        monitor_alive = bool(alerts) or any(
+            r.ok is not None
+            for r in session.liveliness().get(keys.alive(rig, "monitor"), timeout=timeout))
+    if refused:
+        return 1
+    if not monitor_alive:
+        print(f"meshguard alerts: no monitor of rig {rig!r} is running (nothing answered)",
               file=sys.stderr)
         return 1
+    if not alerts:
+        print(f"meshguard alerts: no stored alerts for rig {rig!r}", file=sys.stderr)
     for alert in sorted(alerts, key=lambda a: (a.rig, a.rev, a.t_ns)):
         out.write(line(alert, as_json) + "\n")
     return 0

@@ -72,7 +72,8 @@ def run(endpoint: str, key: str, rig: str, *, count: int | None, timeout: float 
                     line = {"key": item.key, "deleted": True}
                 else:
                     try:
-                        line = {"key": item.key, **to_json(decode_any(item.payload), full=full)}
+                        msg = decode_any(item.payload, key=item.key)
+                        line = {"key": item.key, **to_json(msg, full=full)}
                     except MessageError as exc:
                         line = {"key": item.key, "error": exc.reason, "detail": str(exc)}
                 out.write(json.dumps(line) + "\n")

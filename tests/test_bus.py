@@ -1,22 +1,45 @@
 """The :class:`common.bus.Bus` interface: every behaviour a service relies on, run on the
-in-memory bus and on a real zenoh router alike (``make_bus`` fixture), plus a service wired to
-the in-memory bus."""
+in-memory bus and on a real zenoh router alike (``make_bus`` fixture); services (the allocator,
+the monitor's history) wired to both; and the attacks on message trust of issue 7 that land in
+this layer (forged sequence numbers, replays, another rig's body, restarts, history queries)."""
 
 from __future__ import annotations
 
+import io
+import json
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
 from common import keys
-from common.bus import Bus, Inbox, MemoryNetwork, QueryInbox, Wakeup
-from common.config import Config
-from common.messages import ActuatorDrive, AllocatorState, ControlCommand, Metrics
+from common.bus import (
+    Bus,
+    Inbox,
+    MemoryNetwork,
+    QueryInbox,
+    Received,
+    SampleInbox,
+    Wakeup,
+    ZenohBus,
+)
+from common.config import Config, override
+from common.messages import (
+    ActuatorDrive,
+    Alert,
+    AllocatorState,
+    ControlCommand,
+    Metrics,
+    SampleBlock,
+    decode,
+)
+from services import alerts
 from services.allocator.service import AllocatorNode
+from services.monitor.service import MonitorNode
 from tests.conftest import BusFactory
 
 TIMEOUT_S = 10.0
@@ -234,3 +257,158 @@ def test_the_allocator_answers_a_command_with_a_drive(make_bus: BusFactory,
         stop.set()
         thread.join(timeout=TIMEOUT_S)
     assert not thread.is_alive()
+
+
+# ---------------------------------------------------------------------------------------------
+# Message trust (issue 7): attacks that land in the bus layer, on both buses.
+
+
+def state(**fields: Any) -> dict[str, Any]:
+    return {"rev": 1, "peak_force_n": 0.0, "max_residual": 0.0, "clipped": False,
+            "watchdog": False, "rejected": 0, "stale": 0, **fields}
+
+
+def received(bus: Bus, inbox: Inbox, stop: threading.Event, n: int) -> list[Received]:
+    got: list[Received] = []
+    while len(got) < n:
+        assert bus.wait(stop, TIMEOUT_S), f"{len(got)} of {n} messages"
+        got += list(inbox.drain())
+    return got
+
+
+def test_a_forged_huge_seq_never_locks_the_real_publisher_out(
+        make_bus: BusFactory, stop: threading.Event) -> None:
+    real, forger, consumer = make_bus("allocator"), make_bus("forger"), make_bus("controller")
+    inbox = Inbox("controller")
+    consumer.subscribe(keys.CONTROL_STATE, inbox)
+    connected(real, consumer)
+    connected(forger, consumer)
+    pub, forged = (b.publisher(keys.CONTROL_STATE, control=True) for b in (real, forger))
+    pub.send(AllocatorState, **state(rev=1))
+    forged.seq = 2**62  # seq 2⁶² of the forger's own epoch …
+    forged.send(AllocatorState, **state(rev=2, watchdog=True))
+    for rev in (3, 4):
+        pub.send(AllocatorState, **state(rev=rev))  # … and the real publisher carries on
+    forged.seq = 0  # the forger's "restart" from seq 0 is stale: same epoch
+    forged.send(AllocatorState, **state(rev=5, watchdog=True))
+    replay = forger.publisher(keys.CONTROL_STATE, control=True)
+    replay.epoch = real.epoch  # seq 0 of the real publisher's epoch, replayed: stale
+    replay.send(AllocatorState, **state(rev=6, watchdog=True))
+    decoded = [inbox.decode(item, AllocatorState) for item in received(consumer, inbox, stop, 6)]
+    accepted = [(s.epoch == real.epoch, s.rev) for s in decoded if s is not None]
+    assert sorted(accepted) == [(False, 2), (True, 1), (True, 3), (True, 4)]
+    assert dict(inbox.rejects.counts) == {"stale": 2} and inbox.seq.gaps == 0
+
+
+def test_a_body_for_another_rig_is_rejected(make_bus: BusFactory,
+                                            stop: threading.Event) -> None:
+    forger, consumer = make_bus("forger"), make_bus("plant")
+    inbox = Inbox("plant")
+    consumer.subscribe(keys.CONTROL_STATE, inbox)
+    connected(forger, consumer)
+    pub = forger.publisher(keys.CONTROL_STATE, control=True)  # meshguard/rig1/control/state
+    pub.rig = "evil"
+    pub.send(AllocatorState, **state())
+    [item] = received(consumer, inbox, stop, 1)
+    assert inbox.decode(item, AllocatorState) is None
+    assert dict(inbox.rejects.counts) == {"rig": 1}
+
+
+def test_a_restarted_sensor_node_is_followed_at_once(make_bus: BusFactory,
+                                                     stop: threading.Event) -> None:
+    consumer = make_bus("monitor")
+    inbox = SampleInbox("monitor", samples_per_rev=16)
+    consumer.subscribe(keys.SENSOR_ACCEL, inbox)
+    revs: list[tuple[int, int]] = []
+    for run in range(2):  # the node's first run reaches rev 4, the restarted one counts again
+        node = make_bus("plant")
+        connected(node, consumer)
+        pub = node.publisher(keys.SENSOR_ACCEL, control=False)
+        for first in range(0, 16 * (5 - 3 * run), 8):
+            pub.send(SampleBlock, first_index=first, fs_hz=160.0, samples_per_rev=16,
+                     angle_rad=0.0, samples=np.full((3, 8), float(run)))
+        for item in received(consumer, inbox, stop, 2 * (5 - 3 * run)):
+            revs += [(r.rev, int(r.samples[0, 0])) for r in inbox.revolutions_of(item)]
+        node.close()
+    assert revs == [(0, 0), (1, 0), (2, 0), (3, 0), (4, 0), (0, 1), (1, 1)]
+    assert inbox.restarts == 1 and inbox.rejects.total == 0 and inbox.lost == 0
+
+
+@pytest.fixture
+def monitor(make_bus: BusFactory, tmp_path: Path, stop: threading.Event
+            ) -> Iterator[tuple[MonitorNode, Bus]]:
+    """A monitor node on the bus answering history queries in a thread, three alerts
+    stored, and a client bus."""
+    cfg = override(Config(), monitor={"data_dir": str(tmp_path)})
+    node = MonitorNode(cfg, make_bus("monitor"))
+    for rev in (10, 20, 30):
+        node.store.add(node.alert_pub.build(
+            Alert, id=f"rig1:sensor_gap:{rev}:raise:test", kind="sensor_gap",
+            severity="warning", rev=rev, message="gap", evidence={"gaps": 1.0}))
+    client = make_bus("client")
+    thread = threading.Thread(target=node.run, args=(stop,))
+    thread.start()
+    try:
+        until(lambda: [s for s, _ in client.alive("monitor")] == ["monitor"])
+        yield node, client
+    finally:
+        stop.set()
+        thread.join(timeout=TIMEOUT_S)
+    assert not thread.is_alive()
+
+
+def test_every_stored_alert_comes_back_with_the_default_consolidation(
+        monitor: tuple[MonitorNode, Bus]) -> None:
+    _, client = monitor
+    replies = client.get(f"{keys.MONITOR_ALERT_HISTORY}/**")
+    assert sorted(r.key for r in replies) == [keys.history_reply("rig1", i) for i in range(3)]
+    alerts = [decode(r.payload, Alert, key=r.key) for r in replies]
+    assert sorted(a.rev for a in alerts) == [10, 20, 30]
+    later = client.get(f"{keys.MONITOR_ALERT_HISTORY}/**", parameters="from_rev=15")
+    assert sorted(decode(r.payload, Alert).rev for r in later) == [20, 30]
+    plain = client.get(keys.MONITOR_ALERT_HISTORY)  # answered on its one key: no crash
+    assert plain and all(r.ok and r.key.endswith("/history") for r in plain)
+
+
+@pytest.mark.parametrize("parameters", ["to_rev=9223372036854775808", "from_rev=-1",
+                                        "to_rev=1e3", "severity=panic", "to_rev=" + "9" * 5000])
+def test_a_bad_history_query_gets_an_error_reply_and_the_monitor_carries_on(
+        monitor: tuple[MonitorNode, Bus], parameters: str) -> None:
+    _, client = monitor
+    [error] = client.get(f"{keys.MONITOR_ALERT_HISTORY}/**", parameters=parameters)
+    assert not error.ok and error.payload
+    assert len(client.get(f"{keys.MONITOR_ALERT_HISTORY}/**")) == 3  # still answering
+
+
+def test_alerts_history_tells_no_alerts_from_no_monitor(
+        router: str, tmp_path: Path, stop: threading.Event,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    def history(**params: Any) -> tuple[int, list[str], str]:
+        out = io.StringIO()
+        code = alerts.history(router, "rig1", **{"from_rev": None, "to_rev": None, **params},
+                              severity="info", as_json=True, timeout=2.0, out=out)
+        return code, out.getvalue().splitlines(), capsys.readouterr().err
+
+    code, lines, err = history()
+    assert (code, lines) == (1, []) and "no monitor" in err
+    cfg = override(Config(), monitor={"data_dir": str(tmp_path)})
+    with ZenohBus(router, "rig1", "monitor") as bus:
+        node = MonitorNode(cfg, bus)
+        thread = threading.Thread(target=node.run, args=(stop,))
+        thread.start()
+        try:
+            until(lambda: bool(bus.alive("monitor")))
+            code, lines, err = history()
+            assert (code, lines) == (0, []) and "no stored alerts" in err
+            for rev in (5, 6):
+                node.store.add(node.alert_pub.build(
+                    Alert, id=f"rig1:watchdog:{rev}:raise:test", kind="watchdog",
+                    severity="warning", rev=rev, message="no commands", evidence={}))
+            code, lines, _ = history()
+            assert code == 0 and [json.loads(line)["rev"] for line in lines] == [5, 6]
+            code, lines, err = history(to_rev=9223372036854775808)
+            assert (code, lines) == (1, []) and "to_rev=9223372036854775808" in err
+            assert thread.is_alive()
+        finally:
+            stop.set()
+            thread.join(timeout=TIMEOUT_S)

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from common import messages as m
-from common.bus import Inbox, Received, SeqTracker
+from common.bus import Inbox, Received, SampleInbox, SeqTracker
 from common.messages import (
     MESSAGE_TYPES,
     ActuatorDrive,
@@ -49,10 +49,12 @@ from common.messages import (
     SchemaMismatch,
     SensorInfo,
     TfdFrame,
+    WrongRig,
 )
 
 RIG = "rig-1"
 T_NS = 1_700_000_000_000_000_000
+EPOCH = 0x0123456789ABCDEF
 WIRE_FORMAT_DOC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
 FAST = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
@@ -181,7 +183,8 @@ def _fields(cls: type[Message]) -> list[FieldInfo]:
         kind = {np.ndarray: "array", int: "int", float: "float", str: "str", bool: "bool",
                 dict: "dict", tuple: "tuple"}[origin]
         has_default = (f.default is not dataclasses.MISSING
-                       or f.default_factory is not dataclasses.MISSING) and f.name != "t_ns"
+                       or f.default_factory is not dataclasses.MISSING
+                       ) and f.name not in ("t_ns", "epoch")
         out.append(FieldInfo(f.name, kind, optional, has_default))
     return out
 
@@ -244,7 +247,7 @@ def test_the_wire_map_has_the_header_and_every_field(cls: type[Message]) -> None
     obj = _unpack(VALID[cls]().encode())
     assert obj["type"] == cls.TYPE and obj["v"] == m.SCHEMA_VERSION == 2
     assert set(obj) == {"type", "v"} | {f.name for f in dataclasses.fields(cls)}
-    assert list(obj)[:5] == ["type", "v", "rig", "seq", "t_ns"]  # our encoder's order
+    assert list(obj)[:6] == ["type", "v", "rig", "epoch", "seq", "t_ns"]  # encoder's order
 
 
 def test_optional_alert_fields_may_be_omitted_or_nil() -> None:
@@ -402,7 +405,8 @@ def test_sample_block_samples_travel_as_raw_bytes() -> None:
     assert wire["data"] == samples.astype("<f8").tobytes(order="C")
     # msgpack bin 16 (0xc5, big-endian length 1536) followed by the raw little-endian doubles.
     assert b"\xa4data\xc5\x06\x00" + struct.pack("<192d", *samples.ravel()) in data
-    assert 1536 < len(data) < 1700  # ~1.6 kB; as a list of floats it would be ≥ 1.7 kB
+    as_list = _pack({**_unpack(data), "samples": samples.tolist()})
+    assert 1536 < len(data) < len(as_list) - 150  # a list of floats: 9 bytes per value
 
 
 def test_rows_are_sensors_and_columns_are_samples() -> None:
@@ -448,14 +452,16 @@ def _hand_packed_sample_block(samples: np.ndarray, seq: int) -> bytes:
                             ("shape", array(u64(3), u64(samples.shape[1]))),
                             ("dtype", s("<f8")))),
         ("angle_rad", f64(math.pi)), ("samples_per_rev", u64(512)), ("fs_hz", f32(5120.0)),
-        ("first_index", u64(256)), ("t_ns", u64(T_NS)), ("seq", u64(seq)), ("rig", s(RIG)),
+        ("first_index", u64(256)), ("t_ns", u64(T_NS)), ("seq", u64(seq)),
+        ("epoch", u64(EPOCH)), ("rig", s(RIG)),
         ("v", u64(m.SCHEMA_VERSION)), ("type", s("sample_block")))
 
 
 def test_a_sample_block_packed_like_a_c_writer_decodes() -> None:
     samples = np.array([[0.5, -0.25], [1.0, 2.0], [-1.5, 0.125]])
     block = m.decode(_hand_packed_sample_block(samples, seq=5), SampleBlock)
-    assert (block.rig, block.seq, block.t_ns, block.first_index) == (RIG, 5, T_NS, 256)
+    assert (block.rig, block.epoch, block.seq, block.t_ns, block.first_index) == (
+        RIG, EPOCH, 5, T_NS, 256)
     assert (block.fs_hz, block.samples_per_rev, block.angle_rad) == (5120.0, 512, math.pi)
     np.testing.assert_array_equal(block.samples, samples)
 
@@ -473,7 +479,7 @@ def _doc_hex_dump(name: str) -> bytes:
 
 
 def test_the_worked_example_in_the_wire_format_doc_is_what_we_encode() -> None:
-    msg = SampleBlock(rig="rig1", seq=3, t_ns=T_NS, first_index=512, fs_hz=5120.0,
+    msg = SampleBlock(rig="rig1", epoch=EPOCH, seq=3, t_ns=T_NS, first_index=512, fs_hz=5120.0,
                       samples_per_rev=512, angle_rad=2 * math.pi,
                       samples=np.array([[0.5, -0.25], [1.0, 2.0], [-1.5, 0.125]]))
     doc = _doc_hex_dump("sample_block_b2")
@@ -684,6 +690,8 @@ def _cases(cls: type[Message]) -> list[Any]:
     cases += [(f"seq={s}", _set("seq", s), InvalidValue) for s in (-1, -(2**63), 2**63)]
     cases += [(f"t_ns={t}", _set("t_ns", t), InvalidValue) for t in (-1, 2**63, 2**64 - 1)]
     cases += [(f"seq={s}-ok", _set("seq", s), None) for s in (0, 2**63 - 1)]
+    cases += [(f"epoch={e}", _set("epoch", e), InvalidValue) for e in (0, -1, 2**63)]
+    cases += [(f"epoch={e}-ok", _set("epoch", e), None) for e in (1, 2**63 - 1)]
     cases += [(f"rig={r!r}", _set("rig", r), InvalidValue)
               for r in ("", "x" * 33, "Rig-1", "rig_1", "rig 1", "*", "rig-1\n", "rïg", "rig/1")]
     cases += [(f"rig={r!r}", _set("rig", r), None) for r in ("x" * 32, "0", "-", "a-b-9")]
@@ -738,10 +746,11 @@ def test_missing_fields_with_defaults_take_the_default() -> None:
     assert drive.watchdog is False and drive.clipped is False
 
 
-def test_t_ns_is_required_on_the_wire() -> None:
+@pytest.mark.parametrize("name", ["t_ns", "epoch"])
+def test_t_ns_and_epoch_are_required_on_the_wire(name: str) -> None:
     obj = _wire_map(SampleBlock)
-    del obj["t_ns"]
-    with pytest.raises(SchemaMismatch, match="t_ns"):
+    del obj[name]
+    with pytest.raises(SchemaMismatch, match=name):
         m.decode(_pack(obj), SampleBlock)
 
 
@@ -871,50 +880,78 @@ def test_fuzz_bit_flips_and_byte_edits(data: st.DataObject, cls: type[Message]) 
 # common.bus: SeqTracker and Inbox.decode (no zenoh session involved).
 
 
+A, B = 0xA, 0xB  # two epochs of one publisher (or two publishers)
+
+
 def test_seq_tracker_counts_gaps_and_rejects_stale() -> None:
     t = SeqTracker()
-    assert [t.accept("k", s) for s in (0, 1, 2)] == [True, True, True] and t.gaps == 0
-    assert t.accept("k", 5) and t.gaps == 2  # 3 and 4 lost
-    assert not t.accept("k", 5)  # repeat
-    assert not t.accept("k", 4)  # regression
-    assert t.last["k"] == 5 and t.gaps == 2
-    assert t.accept("k", 6) and t.gaps == 2
+    assert [t.accept("k", A, s) for s in (0, 1, 2)] == [True, True, True] and t.gaps == 0
+    assert t.accept("k", A, 5) and t.gaps == 2  # 3 and 4 lost
+    assert not t.accept("k", A, 5)  # repeat
+    assert not t.accept("k", A, 4)  # regression
+    assert t.last("k", A) == 5 and t.gaps == 2
+    assert t.accept("k", A, 6) and t.gaps == 2
 
 
-def test_seq_tracker_takes_seq_0_after_higher_as_a_restart() -> None:
+def test_seq_tracker_takes_a_new_epoch_as_a_restart() -> None:
     t = SeqTracker()
     for s in range(10):
-        assert t.accept("k", s)
-    assert t.accept("k", 0) and t.gaps == 0
-    assert t.accept("k", 1) and t.accept("k", 2) and t.gaps == 0
-    assert not t.accept("k", 2)
+        assert t.accept("k", A, s)
+    assert not t.accept("k", A, 0)  # seq 0 of the same epoch is no restart: stale
+    assert t.accept("k", B, 0) and t.gaps == 0 and t.new_epochs == 1
+    assert t.accept("k", B, 1) and t.accept("k", B, 2) and t.gaps == 0
+    assert not t.accept("k", B, 2)
 
 
 def test_seq_tracker_joins_mid_stream_and_tracks_keys_apart() -> None:
     t = SeqTracker()
-    assert t.accept("a", 1000) and t.gaps == 0  # first message seen: no gap claimed
-    assert t.accept("b", 0) and t.accept("b", 1)
-    assert t.accept("a", 1001) and not t.accept("b", 1)
-    assert t.last == {"a": 1001, "b": 1} and t.gaps == 0
+    assert t.accept("a", A, 1000) and t.gaps == 0  # first message seen: no gap claimed
+    assert t.accept("b", A, 0) and t.accept("b", A, 1)
+    assert t.accept("a", A, 1001) and not t.accept("b", A, 1)
+    assert (t.last("a", A), t.last("b", A), t.gaps, t.new_epochs) == (1001, 1, 0, 0)
 
 
-def test_seq_tracker_rejects_a_repeated_seq_0() -> None:
+def test_a_forged_huge_seq_does_not_lock_the_real_publisher_out() -> None:
     t = SeqTracker()
-    assert t.accept("k", 0)
-    assert not t.accept("k", 0)
-    assert t.accept("k", 1) and t.accept("k", 0)  # a restart
-    assert not t.accept("k", 0)  # ... repeated
-    assert t.last["k"] == 0 and t.gaps == 0
+    assert t.accept("k", A, 0) and t.accept("k", A, 1)
+    assert t.accept("k", B, 2**62)  # a forger's epoch: a stream of its own
+    assert t.accept("k", A, 2) and t.accept("k", A, 3) and t.gaps == 0
+    assert not t.accept("k", B, 5)  # the forger is stale in its own epoch
+
+
+def test_a_replayed_seq_0_of_another_epoch_is_stale() -> None:
+    t = SeqTracker()
+    for s in range(5):
+        assert t.accept("k", A, s)  # the publisher's first run …
+    for s in range(3):
+        assert t.accept("k", B, s)  # … and, restarted, its second
+    assert not t.accept("k", A, 0)  # replay of the first run's seq 0
+    assert not t.accept("k", B, 0)
+    assert t.accept("k", B, 3)
+
+
+def test_seq_tracker_remembers_a_bounded_number_of_epochs() -> None:
+    t = SeqTracker()
+    for epoch in range(1, 2 + SeqTracker.EPOCHS_KEPT):
+        assert t.accept("k", epoch, 7)
+    assert len(t.streams["k"]) == SeqTracker.EPOCHS_KEPT
+    assert t.last("k", 1) is None and t.accept("k", 1, 7)  # evicted: new again
 
 
 @FAST
-@given(first=st.integers(0, 2**40), steps=st.lists(st.integers(1, 50), max_size=30))
-def test_seq_tracker_gaps_are_the_missing_numbers(first: int, steps: list[int]) -> None:
+@given(first=st.integers(0, 2**40), steps=st.lists(st.integers(1, 50), max_size=30),
+       forged=st.lists(st.tuples(st.integers(1, 2**63 - 1), st.integers(0, 2**63 - 1)),
+                       max_size=3))
+def test_seq_tracker_gaps_are_the_missing_numbers_whatever_others_send(
+        first: int, steps: list[int], forged: list[tuple[int, int]]) -> None:
     t = SeqTracker()
     seqs = [first]
     for step in steps:
         seqs.append(seqs[-1] + step)
-    assert all(t.accept("k", s) for s in seqs)
+    for i, s in enumerate(seqs):
+        if i < len(forged) and forged[i][0] != A:
+            t.accept("k", *forged[i])  # interleaved messages of other epochs
+        assert t.accept("k", A, s)
     assert t.gaps == seqs[-1] - first - (len(seqs) - 1)
 
 
@@ -961,8 +998,66 @@ def test_inbox_decode_counts_gaps_and_keys_are_separate() -> None:
     other = "meshguard/rig-2/sensor/accel"
     for seq in (0, 1, 4):
         assert inbox.decode(_received(_block(seq)), SampleBlock) is not None
-    assert inbox.decode(_received(_block(0), other), SampleBlock) is not None
+    rig2 = dataclasses.replace(_block(0), rig="rig-2")
+    assert inbox.decode(_received(rig2, other), SampleBlock) is not None
     assert inbox.seq.gaps == 2 and inbox.rejects.total == 0
+
+
+def test_the_body_rig_must_be_the_key_rig() -> None:
+    block = _block(0)  # rig-1
+    for key in ("meshguard/evil/sensor/accel", "meshguard/rig-10/sensor/accel",
+                "elsewhere/rig-1/sensor/accel", "meshguard"):
+        with pytest.raises(WrongRig):
+            m.decode(block.encode(), SampleBlock, key=key)
+        with pytest.raises(WrongRig):
+            m.decode_any(block.encode(), key=key)
+    assert m.decode(block.encode(), SampleBlock, key="meshguard/rig-1/sensor/accel")
+    inbox = Inbox("test")
+    assert inbox.decode(_received(block, "meshguard/evil/sensor/accel"), SampleBlock) is None
+    assert inbox.decode_one_of(_received(_allocator_state(), "meshguard/evil/control/state"),
+                               (AllocatorState,)) is None
+    assert dict(inbox.rejects.counts) == {"rig": 2}
+    assert inbox.seq.streams == {}  # a rejected message leaves no trace in the tracking
+
+
+def test_a_first_index_that_would_overflow_revolutions_is_rejected() -> None:
+    inbox = SampleInbox("test", samples_per_rev=512)
+    huge = _pack({**_wire_map(SampleBlock), "first_index": 2**62})
+    assert inbox.revolutions_of(_received(huge)) == []
+    assert dict(inbox.rejects.counts) == {"value": 1}
+    last = dataclasses.replace(_block(0), first_index=m.MAX_SAMPLE_INDEX - 64)
+    assert m.decode(last.encode(), SampleBlock).rev < 2**44 <= m.MAX_REV // 2
+
+
+def _revolution_blocks(epoch: int, revs: range, spr: int = 512, b: int = 128
+                       ) -> list[Received]:
+    out = []
+    for first in range(revs.start * spr, revs.stop * spr, b):
+        block = SampleBlock(rig=RIG, epoch=epoch, seq=first // b, t_ns=T_NS, first_index=first,
+                            fs_hz=5120.0, samples_per_rev=spr, angle_rad=0.0,
+                            samples=np.full((3, b), float(epoch)))
+        out.append(_received(block))
+    return out
+
+
+def test_a_sensor_restart_restarts_the_revolution_assembly() -> None:
+    inbox = SampleInbox("test", samples_per_rev=512)
+    done = [r for item in _revolution_blocks(A, range(0, 6)) for r in
+            inbox.revolutions_of(item)]
+    assert [r.rev for r in done] == [0, 1, 2, 3, 4, 5]
+    partial = _revolution_blocks(A, range(6, 7))[:2]  # half of rev 6, then the node restarts
+    assert [r for item in partial for r in inbox.revolutions_of(item)] == []
+    again = [r for item in _revolution_blocks(B, range(0, 2)) for r in
+             inbox.revolutions_of(item)]
+    assert [(r.rev, r.samples[0, 0]) for r in again] == [(0, float(B)), (1, float(B))]
+    assert inbox.restarts == 1 and inbox.assembler.dropped == 1  # the half revolution
+    assert inbox.rejects.total == 0
+    replayed = _revolution_blocks(A, range(0, 1))[0]  # an old block of the first run
+    assert inbox.revolutions_of(replayed) == [] and inbox.rejects.counts["stale"] == 1
+    assert inbox.restarts == 1
+
+
+
 
 
 def test_inbox_decode_without_seq_check_accepts_repeats() -> None:

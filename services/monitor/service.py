@@ -33,7 +33,7 @@ import numpy as np
 
 from common import fault_detection as fd
 from common import gear_metrics, keys, sensors
-from common.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus
+from common.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus, reply_on
 from common.config import Config, ConfigError
 from common.messages import (
     SEVERITY_RANK,
@@ -77,7 +77,7 @@ class MonitorNode:
         self.queries = QueryInbox()
         bus.subscribe(keys.SENSOR_ACCEL, self.samples)
         bus.subscribe(keys.CONTROL_STATE, self.states)
-        bus.queryable(keys.MONITOR_ALERT_HISTORY, self.queries)
+        bus.queryable(f"{keys.MONITOR_ALERT_HISTORY}/**", self.queries)
         self.alert_pub = bus.publisher(keys.MONITOR_ALERTS, control=True)
         self.metrics_pub = bus.publisher(keys.MONITOR_METRICS, control=False)
         self.tfd_pub = bus.publisher(keys.MONITOR_TFD, control=False)
@@ -115,10 +115,12 @@ class MonitorNode:
     def _alert(self, kind: str, severity: str, rev: int, message: str,
                evidence: dict[str, float], *, cleared: bool = False,
                location: fd.Location | None = None) -> None:
-        alert = self.alert_pub.build(
-            Alert, id=f"{self.rig}:{kind}:{rev}:{'clear' if cleared else 'raise'}", kind=kind,
+        pub = self.alert_pub
+        alert = pub.build(  # the id carries this monitor's epoch: unique across restarts
+            Alert, id=f"{self.rig}:{kind}:{rev}:{'clear' if cleared else 'raise'}:"
+                      f"{pub.epoch:x}.{pub.seq}", kind=kind,
             severity="info" if cleared else severity, rev=rev, message=message,
-            evidence=evidence, cleared=cleared,
+            evidence={k: v for k, v in evidence.items() if np.isfinite(v)}, cleared=cleared,
             angle_deg=None if location is None else location.angle_deg,
             angle_span_deg=None if location is None else location.span_deg,
             tooth=None if location is None else fd.tooth_index(location.angle_deg,
@@ -257,7 +259,6 @@ class MonitorNode:
         values, self.indicator_state = gear_metrics.condition_indicators(
             tsa, teeth=self.cfg.gear.teeth, samples_per_rev=self.spr,
             state=self.indicator_state)
-        values = {k: float(v) for k, v in values.items() if np.isfinite(v)}
         values.update(residual_rms_m_per_s2=a.residual_rms, fault_angle_deg=a.location.angle_deg,
                       peak_to_background=a.location.peak_to_background,
                       signal_peak_to_background=a.signal_pbr,
@@ -267,6 +268,7 @@ class MonitorNode:
             values["swt_angle_deg"] = a.swt_location.angle_deg
         if self.baseline is not None:
             values["residual_ratio"] = self.healthy_ratio(self.baseline, a.residual_rms)
+        values = {k: float(v) for k, v in values.items() if np.isfinite(v)}  # undefined: out
         self.metrics_pub.send(Metrics, rev=rev, values=values)
 
     def _publish_images(self, rev: int, a: RevolutionAnalysis) -> None:
@@ -291,8 +293,8 @@ class MonitorNode:
                 except ValueError as exc:
                     query.reply_err(str(exc).encode())
                     continue
-                for alert in alerts:
-                    query.reply(query.key_expr, alert.encode())
+                for i, alert in enumerate(alerts):  # distinct keys: consolidation keeps all
+                    reply_on(query, keys.history_reply(self.rig, i), alert.encode())
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():

@@ -10,7 +10,7 @@ import sqlite3
 from pathlib import Path
 
 from common.fault_detection import Baseline
-from common.messages import SEVERITY_RANK, Alert, decode
+from common.messages import MAX_REV, SEVERITY_RANK, Alert, decode
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (
@@ -43,7 +43,11 @@ class AlertStore:
 
     def query(self, rig: str | None = None, *, from_rev: int | None = None,
               to_rev: int | None = None, min_severity: str = "info") -> list[Alert]:
-        """Alerts in revolution order, filtered by rig, revolution range and severity."""
+        """Alerts in revolution order, filtered by rig, revolution range and severity;
+        ValueError for a revolution outside [0, MAX_REV] (SQLite holds only int64)."""
+        for name, rev in (("from_rev", from_rev), ("to_rev", to_rev)):
+            if rev is not None and not 0 <= rev <= MAX_REV:
+                raise ValueError(f"{name}={rev}: a revolution in [0, {MAX_REV}]")
         sql = "SELECT message FROM alerts WHERE severity >= ?"
         args: list[object] = [SEVERITY_RANK[min_severity]]
         for clause, value in (("rig = ?", rig), ("rev >= ?", from_rev), ("rev <= ?", to_rev)):
