@@ -294,15 +294,20 @@ class QueryInbox:
 class SampleInbox(Inbox):
     """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
 
-    A block of another epoch than the last one (the sensor node restarted, its indices
-    counting from 0 again) starts the assembly afresh (:func:`revolution.restart`, counted in
-    ``restarts``) instead of being ignored until it passes the old index.
+    A block with another number of rows than ``channels`` (the three tangential
+    accelerometers, for the controller's and the monitor's fusion) is rejected and counted
+    (reason ``channels``). A block of another epoch than the last one (the sensor node
+    restarted, its indices counting from 0 again) starts the assembly afresh
+    (:func:`revolution.restart`, counted in ``restarts``) instead of being ignored until it
+    passes the old index.
     """
 
-    def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096) -> None:
+    def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096, *,
+                 channels: int = 3) -> None:
         super().__init__(service, maxsize)
         self.samples_per_rev = samples_per_rev
-        self.assembler = AssemblerState(samples_per_rev)
+        self.channels = channels  # rows a block must have (reason "channels" otherwise)
+        self.assembler = AssemblerState(samples_per_rev, channels)
         self.last_block_samples = 0
         self.epoch: int | None = None  # of the stream being assembled
         self.restarts = 0
@@ -330,6 +335,10 @@ class SampleInbox(Inbox):
         if block.samples_per_rev != self.samples_per_rev:
             self.rejects.add("value", f"samples_per_rev {block.samples_per_rev}, configured "
                                       f"{self.samples_per_rev}")
+            return []
+        if block.channels != self.channels:
+            self.rejects.add("channels", f"a block of {block.channels} rows; {self.channels} "
+                                         f"expected")
             return []
         if block.epoch != self.epoch:
             if self.epoch is not None:

@@ -55,6 +55,7 @@ SEVERITY_RANK = {"info": 0, "warning": 1, "alarm": 2}  # Alert.severity, least t
 MAX_INT64 = 2**63 - 1  # every counter, seq, epoch and t_ns: fits int64 (SQLite, numpy)
 MAX_SAMPLE_INDEX = 2**48  # sample indices (a block's revolution < 2**44)
 MAX_REV = 2**45  # every revolution field
+MAX_CHANNELS = 16  # rows of a sample block
 MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.max_force_n ≤ this)
 Mode = Literal["off", "fixed", "adaptive", "safe"]
 Severity = Literal["info", "warning", "alarm"]
@@ -63,6 +64,7 @@ AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_s
 Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
 Signal = Literal["torsional", "residual"]
 Source = Literal["plant", "daq"]
+Mounting = Literal["gear_tangential", "housing"]
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_DIM = 2**31  # bound on the product of an array's non-zero dimensions
 HEADER_KEYS = ("type", "v")  # written by encode(); no message field may be named so
@@ -399,10 +401,13 @@ def from_map(obj: dict[str, Any], cls: type[M], *, key: str | None = None) -> M:
 
 @dataclass(frozen=True, kw_only=True)
 class SampleBlock(Message):
-    """``sensor/accel``: B consecutive samples of the three accelerometers (m/s²).
+    """``sensor/accel``: B consecutive samples of C channels (1 ≤ C ≤ 16), in the units and
+    mountings that the sensor node's :class:`SensorInfo` gives for each row.
 
-    ``samples`` has shape (3, B), row i = sensor i at angle θ − 2πi/3. Sample j of the block
-    has global index ``first_index + j`` and shaft angle ``angle_rad + 2π j / samples_per_rev``.
+    ``samples`` has shape (C, B). For the plant (and the report) the rows are the three
+    tangential accelerometers on the gear (m/s²), row i at angle θ − 2πi/3. Sample j of the
+    block has global index ``first_index + j`` and shaft angle
+    ``angle_rad + 2π j / samples_per_rev``.
     """
 
     TYPE: ClassVar[str] = "sample_block"
@@ -419,8 +424,9 @@ class SampleBlock(Message):
         _range("angle_rad", self.angle_rad, -1e12, 1e12)
         _array_shape("samples", self.samples, 2)
         channels, n = self.samples.shape
-        if channels != 3 or not 1 <= n <= 65536:
-            raise InvalidValue(f"samples shape {self.samples.shape}, expected (3, 1…65536)")
+        if not 1 <= channels <= MAX_CHANNELS or not 1 <= n <= 65536:
+            raise InvalidValue(f"samples shape {self.samples.shape}, expected "
+                               f"(1…{MAX_CHANNELS}, 1…65536)")
         _int_range("first_index", self.first_index, 0, MAX_SAMPLE_INDEX - n)
         _bounded_array("samples", self.samples, 1e7)
 
@@ -429,13 +435,25 @@ class SampleBlock(Message):
         return int(self.samples.shape[1])
 
     @property
+    def channels(self) -> int:
+        return int(self.samples.shape[0])
+
+    @property
     def rev(self) -> int:
         return self.first_index // self.samples_per_rev
 
 
 @dataclass(frozen=True, kw_only=True)
 class SensorInfo(Message):
-    """Reply to a ``sensor/info`` query: what the sensor node is and how it samples."""
+    """Reply to a ``sensor/info`` query: what the sensor node is, how it samples, and what
+    each row of its sample blocks is.
+
+    Per channel (row) c, in the parallel fields ``channel_*``: its name, its mounting
+    (``gear_tangential``: tangential on the gear at ``channel_angle_deg`` of shaft angle from
+    sensor 0, as the report's three; ``housing``: on the gearbox housing, the angle then its
+    position around the shaft), the unit of its samples and its sensitivity (V per unit;
+    informational, the samples are already in the unit; 0 for a simulated sensor).
+    """
 
     TYPE: ClassVar[str] = "sensor_info"
     source: Source
@@ -450,6 +468,11 @@ class SensorInfo(Message):
     teeth: int
     speed_rpm: float
     next_index: int  # index of the next sample to be published
+    channel_names: tuple[str, ...]
+    channel_mountings: tuple[Mounting, ...]
+    channel_angles_deg: FloatArray
+    channel_units: tuple[str, ...]
+    channel_sensitivities: FloatArray
     late_drives: int = 0  # drives that arrived after their revolution had started
     rejected: int = 0  # drives rejected by validation
     lockstep_timeouts: int = 0
@@ -467,6 +490,36 @@ class SensorInfo(Message):
         _range("speed_rpm", self.speed_rpm, 0.0, 60000.0)
         _int_range("next_index", self.next_index, 0, MAX_SAMPLE_INDEX)
         _counters(self, "late_drives", "rejected", "lockstep_timeouts")
+        self._check_channels()
+
+    def _check_channels(self) -> None:
+        c = len(self.channel_names)
+        if not 1 <= c <= MAX_CHANNELS:
+            raise InvalidValue(f"{c} channels, expected 1…{MAX_CHANNELS}")
+        texts = {"channel_names": self.channel_names, "channel_units": self.channel_units}
+        for name, values in texts.items():
+            if not all(isinstance(v, str) and 1 <= len(v) <= 32 for v in values):
+                raise InvalidValue(f"{name} = {values!r}: strings of 1–32 characters")
+        if len(set(self.channel_names)) != c:
+            raise InvalidValue(f"channel_names = {self.channel_names!r} repeat a name")
+        mountings = typing.get_args(Mounting)
+        if not all(isinstance(v, str) and v in mountings for v in self.channel_mountings):
+            raise InvalidValue(f"channel_mountings = {self.channel_mountings!r}: each one of "
+                               f"{list(mountings)}")
+        for name in ("channel_angles_deg", "channel_sensitivities"):
+            _array_shape(name, getattr(self, name), 1)
+        if not (len(self.channel_mountings) == len(self.channel_units) == c
+                == self.channel_angles_deg.shape[0] == self.channel_sensitivities.shape[0]):
+            raise InvalidValue("the channel_* fields do not all have one entry per channel")
+        if np.any(self.channel_angles_deg < 0) or np.any(self.channel_angles_deg >= 360):
+            raise InvalidValue("channel_angles_deg outside [0, 360)")
+        if np.any(self.channel_sensitivities < 0) or np.any(self.channel_sensitivities > 1e6):
+            raise InvalidValue("channel_sensitivities outside [0, 1e6]")
+
+    @property
+    def tangential_rows(self) -> tuple[int, ...]:
+        """Rows mounted ``gear_tangential``, in order."""
+        return tuple(i for i, m in enumerate(self.channel_mountings) if m == "gear_tangential")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -653,6 +706,16 @@ class TfdFrame(Message):
             raise InvalidValue(f"image shape {self.image.shape}, expected (1…4096, 1…4096)")
         if np.max(np.abs(self.image)) > np.finfo(np.float32).max:
             raise InvalidValue("image exceeds the float32 range it is sent in")
+
+
+def tangential_channels(count: int = 3) -> dict[str, Any]:
+    """The ``channel_*`` fields of :class:`SensorInfo` for ``count`` tangential accelerometers
+    on the gear, row i at θ − 2πi/count (the report's three: 0°, 240°, 120°), in m/s²."""
+    return {"channel_names": tuple(f"accel{i}" for i in range(count)),
+            "channel_mountings": ("gear_tangential",) * count,
+            "channel_angles_deg": (-360.0 * np.arange(count) / count) % 360.0,
+            "channel_units": ("m/s^2",) * count,
+            "channel_sensitivities": np.zeros(count)}
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (

@@ -412,3 +412,22 @@ def test_alerts_history_tells_no_alerts_from_no_monitor(
         finally:
             stop.set()
             thread.join(timeout=TIMEOUT_S)
+
+
+def test_a_block_of_other_rows_is_counted_by_the_fusion_and_taken_by_the_clock(
+        make_bus: BusFactory, stop: threading.Event) -> None:
+    node, controller, allocator = make_bus("daq"), make_bus("controller"), make_bus("allocator")
+    fusion, clock = SampleInbox("controller", samples_per_rev=16), Inbox("allocator-clock")
+    controller.subscribe(keys.SENSOR_ACCEL, fusion)
+    allocator.subscribe(keys.SENSOR_ACCEL, clock)
+    connected(node, controller)
+    connected(node, allocator)
+    pub = node.publisher(keys.SENSOR_ACCEL, control=False)
+    for i, rows in enumerate((1, 4, 3)):
+        pub.send(SampleBlock, first_index=16 * i, fs_hz=160.0, samples_per_rev=16,
+                 angle_rad=0.0, samples=np.ones((rows, 16)))
+    revs = [r.rev for item in received(controller, fusion, stop, 3)
+            for r in fusion.revolutions_of(item)]
+    assert revs == [2] and dict(fusion.rejects.counts) == {"channels": 2}
+    blocks = [clock.decode(item, SampleBlock) for item in received(allocator, clock, stop, 3)]
+    assert [b.channels for b in blocks if b is not None] == [1, 4, 3]

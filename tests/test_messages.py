@@ -79,6 +79,12 @@ def _sensor_info() -> SensorInfo:
                       samples_per_rev=512, block_samples=64, sensor_radius_m=0.1,
                       actuator_radius_m=0.1, pitch_radius_m=0.15, pressure_angle_deg=20.0,
                       gravity_m_per_s2=9.81, teeth=16, speed_rpm=600.0, next_index=4096,
+                      channel_names=("gear0", "gear1", "gear2", "case-top"),
+                      channel_mountings=("gear_tangential", "gear_tangential",
+                                         "gear_tangential", "housing"),
+                      channel_angles_deg=np.array([0.0, 240.0, 120.0, 90.0]),
+                      channel_units=("m/s^2", "m/s^2", "m/s^2", "g"),
+                      channel_sensitivities=np.array([0.0, 0.0, 0.0, 0.1]),
                       late_drives=2, rejected=1, lockstep_timeouts=3)
 
 
@@ -621,7 +627,15 @@ def _range_cases(cls: type[Message]) -> list[Any]:
                      ("gravity_m_per_s2", 101.0), ("speed_rpm", -1.0),
                      ("speed_rpm", 60001.0), ("teeth", 0), ("teeth", 10001),
                      ("next_index", -1), ("next_index", 2**48 + 1), ("late_drives", -1),
-                     ("rejected", 2**63), ("lockstep_timeouts", -1), ("source", "sim")],
+                     ("rejected", 2**63), ("lockstep_timeouts", -1), ("source", "sim"),
+                     ("channel_names", []), ("channel_names", ["a", "b", "c"]),
+                     ("channel_names", ["a", "a", "b", "c"]),
+                     ("channel_names", ["a", "", "b", "c"]),
+                     ("channel_names", [f"c{i}" for i in range(17)]),
+                     ("channel_names", ["a", "b", "c", 1]),
+                     ("channel_mountings", ["gear_tangential"] * 3 + ["shaft"]),
+                     ("channel_mountings", ["gear_tangential"] * 3),
+                     ("channel_units", ["g"] * 5), ("channel_units", ["g", "g", "g", "x" * 33])],
         ActuatorDrive: [("rev", -1), ("rev", 2**45 + 1), ("command_seq", -2),
                         ("command_seq", 2**63)],
         ControlCommand: [("apply_from_rev", -1), ("apply_from_rev", 2**45 + 1), ("orders", []),
@@ -652,10 +666,21 @@ def _range_cases(cls: type[Message]) -> list[Any]:
         name, value = arrays_too_big[cls]
         out.append((f"{name}-too-big", _edit_array(name, _element(value)), InvalidValue))
     if cls is SampleBlock:
-        out += [("samples=(2,B)", _edit_array("samples", _resize(lambda s: (2, s[1]))),
+        out += [(f"samples=({c},B)-ok", _edit_array("samples", _resize(lambda s, c=c: (c, s[1]))),
+                 None) for c in (1, 2, 16)]
+        out += [("samples=(17,B)", _edit_array("samples", _resize(lambda s: (17, s[1]))),
                  InvalidValue),
                 ("samples=(3,65537)", _edit_array("samples", _resize(lambda s: (3, 65537))),
                  InvalidValue)]
+    if cls is SensorInfo:
+        out += [("channel_angles_deg=360", _edit_array("channel_angles_deg", _element(360.0)),
+                 InvalidValue),
+                ("channel_angles_deg=-1", _edit_array("channel_angles_deg", _element(-1.0)),
+                 InvalidValue),
+                ("channel_sensitivities=-1",
+                 _edit_array("channel_sensitivities", _element(-1.0)), InvalidValue),
+                ("channel_angles_deg=(3,)",
+                 _edit_array("channel_angles_deg", _resize(lambda s: (3,))), InvalidValue)]
     if cls is ActuatorDrive:
         out.append(("forces=(3,15)", _edit_array("forces", _resize(lambda s: (3, 15))),
                     InvalidValue))
@@ -855,7 +880,7 @@ def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value:
           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(data=st.data(), value=OBJECTS)
 def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
-    cls = data.draw(st.sampled_from([SampleBlock, ActuatorDrive, ControlCommand,
+    cls = data.draw(st.sampled_from([SampleBlock, SensorInfo, ActuatorDrive, ControlCommand,
                                      ControllerState, TfdFrame]))
     obj = _wire_map(cls)
     name = data.draw(st.sampled_from([f.name for f in _fields(cls) if f.kind == "array"]))
@@ -1092,3 +1117,23 @@ def test_inbox_tracks_seq_per_key_and_message_type() -> None:
     assert inbox.decode_one_of(_received(_metrics(), key), both) is None  # not one of both
     assert inbox.decode_one_of(_received(alloc[1], key), both) is None  # repeat
     assert dict(inbox.rejects.counts) == {"schema": 1, "stale": 1}
+
+
+def test_tangential_channels_describe_the_reports_three_sensors() -> None:
+    info = dataclasses.replace(_sensor_info(), **m.tangential_channels())
+    got = m.decode(info.encode(), SensorInfo)
+    assert got.tangential_rows == (0, 1, 2) and got.channel_units == ("m/s^2",) * 3
+    np.testing.assert_array_equal(got.channel_angles_deg, [0.0, 240.0, 120.0])
+    assert _sensor_info().tangential_rows == (0, 1, 2)  # the housing row is not one
+
+
+def test_a_block_without_three_rows_is_counted_not_assembled() -> None:
+    inbox = SampleInbox("test", samples_per_rev=512)
+    for rows in (1, 4, 16):
+        block = dataclasses.replace(_block(rows), samples=np.zeros((rows, 64)))
+        assert inbox.revolutions_of(_received(block)) == []
+    assert dict(inbox.rejects.counts) == {"channels": 3}
+    one_row = SampleInbox("test", samples_per_rev=512, channels=1)
+    block = dataclasses.replace(_block(0), first_index=0, samples=np.ones((1, 512)))
+    [rev] = one_row.revolutions_of(_received(block))
+    assert rev.samples.shape == (1, 512) and one_row.rejects.total == 0

@@ -21,7 +21,7 @@ from common.bus import Bus, Inbox, QueryInbox, ZenohBus
 from common.config import Config
 from common.drive_schedule import DriveSchedule
 from common.gear_plant import GearPlant
-from common.messages import ActuatorDrive, SampleBlock, SensorInfo
+from common.messages import ActuatorDrive, SampleBlock, SensorInfo, tangential_channels
 
 log = logging.getLogger("meshguard.plant")
 
@@ -66,7 +66,7 @@ class PlantNode:
                 gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2, teeth=g.teeth,
                 speed_rpm=g.speed_rpm, next_index=self.plant.next_index,
                 late_drives=self.schedule.late, rejected=self.drives.rejects.total,
-                lockstep_timeouts=self.lockstep_timeouts)
+                lockstep_timeouts=self.lockstep_timeouts, **tangential_channels())
             self.info_seq += 1
             with query:
                 query.reply(query.key_expr, info.encode())
