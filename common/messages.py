@@ -1,8 +1,10 @@
 """Every message that crosses a process boundary, with its fields, units and validation.
 
 A message is a msgpack map. Every map carries the header ``type`` (str), ``v`` (schema
-version, int), ``rig`` (str), ``seq`` (per-publisher counter from 0) and ``t_ns`` (publisher's
-wall clock, ns since the Unix epoch). Sample arrays travel as a map
+version, int), ``rig`` (str, equal to the key's rig), ``epoch`` (the publisher's session: a
+random id drawn when it starts, so a restart is a new epoch), ``seq`` (per-publisher counter
+from 0 within its epoch) and ``t_ns`` (publisher's wall clock, ns since the Unix epoch).
+Sample arrays travel as a map
 ``{"dtype": "<f8", "shape": [...], "data": <raw little-endian bytes, C order>}``, never as lists
 of floats. ``docs/wire-format.md`` describes the same bytes for writers in other languages.
 
@@ -12,6 +14,11 @@ complex, float16, object, …) is refused with :class:`TypeError`. A field can n
 in its metadata (``field(metadata={"wire_dtype": "<f4"})``, as ``TfdFrame.image`` does); the
 receiver always gets float64.
 
+Every number is range-checked so that nothing that passes the decoder can overflow a consumer:
+integers fit int64 (SQLite), sample indices stay below ``MAX_SAMPLE_INDEX`` = 2⁴⁸ so a block's
+revolution is below 2⁴⁴, and every ``rev`` field is at most ``MAX_REV`` = 2⁴⁵ (room for a
+consumer's look-ahead; exact in float64); forces are at most ``MAX_FORCE_N``.
+
 Exceptions (all subclasses of :class:`MessageError`, which carries a short ``reason`` used as a
 counter key)::
 
@@ -19,26 +26,45 @@ counter key)::
     ├── MalformedMessage   not msgpack, not a map, or trailing bytes
     ├── SchemaMismatch     wrong ``type`` or ``v``, missing or unknown field, wrong field type
     └── InvalidValue       non-finite number, wrong array shape or dtype, value out of range
+        └── WrongRig       the body's ``rig`` is not the rig of the key it came on
 
-``decode(data, cls)`` never raises anything else, whatever the bytes.
+``decode(data, cls, key=...)`` never raises anything else, whatever the bytes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import re
+import secrets
 import time
+import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar, get_type_hints
+from typing import Any, ClassVar, Literal, TypeVar, get_type_hints
 
 import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-SCHEMA_VERSION = 1
+from . import keys
+
+SCHEMA_VERSION = 2
 SEVERITY_RANK = {"info": 0, "warning": 1, "alarm": 2}  # Alert.severity, least to most
+MAX_INT64 = 2**63 - 1  # every counter, seq, epoch and t_ns: fits int64 (SQLite, numpy)
+MAX_SAMPLE_INDEX = 2**48  # sample indices (a block's revolution < 2**44)
+MAX_REV = 2**45  # every revolution field
+MAX_CHANNELS = 16  # rows of a sample block
+MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.max_force_n ≤ this)
+Mode = Literal["off", "fixed", "adaptive", "safe"]
+Severity = Literal["info", "warning", "alarm"]
+AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_saturation",
+                    "watchdog", "indicator_excursion"]
+Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
+Signal = Literal["torsional", "residual"]
+Source = Literal["plant", "daq"]
+Mounting = Literal["gear_tangential", "housing"]
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_DIM = 2**31  # bound on the product of an array's non-zero dimensions
 HEADER_KEYS = ("type", "v")  # written by encode(); no message field may be named so
@@ -65,8 +91,23 @@ class InvalidValue(MessageError):
     reason = "value"
 
 
+class WrongRig(InvalidValue):
+    reason = "rig"
+
+
 def now_ns() -> int:
     return time.time_ns()
+
+
+def new_epoch() -> int:
+    """A fresh publisher epoch: a random id in [1, 2⁶³ − 1]."""
+    return 1 + secrets.randbelow(MAX_INT64)
+
+
+@functools.cache
+def process_epoch() -> int:
+    """This process's epoch, drawn on first use: the default ``epoch`` of a message."""
+    return new_epoch()
 
 
 def _finite(name: str, value: float) -> None:
@@ -80,15 +121,54 @@ def _range(name: str, value: float, lo: float, hi: float) -> None:
         raise InvalidValue(f"{name} = {value!r} outside [{lo}, {hi}]")
 
 
-def _positive(name: str, value: float) -> None:
-    _finite(name, value)
-    if not value > 0:
-        raise InvalidValue(f"{name} = {value!r} is not > 0")
+def _int_range(name: str, value: int, lo: int, hi: int) -> None:
+    if not lo <= value <= hi:
+        raise InvalidValue(f"{name} = {value!r} outside [{lo}, {hi}]")
+
+
+def _counters(msg: object, *names: str) -> None:
+    for name in names:
+        _int_range(name, getattr(msg, name), 0, MAX_INT64)
+
+
+def _rev(name: str, value: int) -> None:
+    _int_range(name, value, 0, MAX_REV)
 
 
 def _finite_values(name: str, values: dict[str, float]) -> None:
     for key, value in values.items():
         _finite(f"{name}[{key}]", value)
+
+
+def _bounded_array(name: str, arr: FloatArray, limit: float) -> None:
+    if np.max(np.abs(arr), initial=0.0) > limit:
+        raise InvalidValue(f"{name} exceeds {limit:g}")
+
+
+def _orders(orders: tuple[int, ...]) -> None:
+    if not 1 <= len(orders) <= 64 or not all(
+            isinstance(o, int) and not isinstance(o, bool) and 1 <= o <= 32768 for o in orders):
+        raise InvalidValue(f"orders = {orders!r}: 1–64 integers in [1, 32768]")
+    if len(set(orders)) != len(orders):
+        raise InvalidValue(f"orders = {orders!r} repeat an order")
+
+
+def _per_order(msg: object, names: tuple[str, ...], limit: float) -> None:
+    """Every array in ``names`` is 1-D, finite, one value per ``msg.orders``, |·| ≤ limit."""
+    n = len(msg.orders)  # type: ignore[attr-defined]
+    for name in names:
+        arr = getattr(msg, name)
+        _array_shape(name, arr, 1)
+        if arr.shape != (n,):
+            raise InvalidValue(f"{name} shape {arr.shape} does not match orders")
+        _bounded_array(name, arr, limit)
+
+
+def bounded_force(force: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """``force`` (complex amplitudes, N) with real and imaginary parts clipped to
+    ±``MAX_FORCE_N``, so a command computed from any accepted input can be sent."""
+    return (np.clip(force.real, -MAX_FORCE_N, MAX_FORCE_N)
+            + 1j * np.clip(force.imag, -MAX_FORCE_N, MAX_FORCE_N))
 
 
 def _array_shape(name: str, arr: FloatArray, ndim: int) -> None:
@@ -149,6 +229,7 @@ class Message:
 
     TYPE: ClassVar[str] = ""
     rig: str
+    epoch: int = field(default_factory=process_epoch)
     seq: int
     t_ns: int = field(default_factory=now_ns)
 
@@ -163,8 +244,8 @@ class Message:
         """Raise :class:`InvalidValue` if a field is out of range (subclasses extend)."""
         if not isinstance(self.rig, str) or not _RIG.fullmatch(self.rig):
             raise InvalidValue(f"rig = {self.rig!r} must match [a-z0-9-]{{1,32}}")
-        if self.seq < 0:
-            raise InvalidValue(f"seq = {self.seq} is negative")
+        _int_range("epoch", self.epoch, 1, MAX_INT64)
+        _counters(self, "seq", "t_ns")
 
     def encode(self) -> bytes:
         """msgpack bytes of this message, after :meth:`check` (InvalidValue) on the values as
@@ -205,6 +286,12 @@ def _check_field(cls_name: str, name: str, value: Any, hint: Any) -> Any:
     text = str(hint)
     if hint is np.ndarray or "ndarray" in text:
         return decode_array(name, value)
+    if origin is Literal:
+        if not isinstance(value, str):
+            raise SchemaMismatch(f"{cls_name}.{name}: {type(value).__name__} is not str")
+        if value not in typing.get_args(hint):
+            raise InvalidValue(f"{name} = {value!r}: one of {list(typing.get_args(hint))}")
+        return value
     if hint is bool:
         ok = isinstance(value, bool)
     elif hint is int:
@@ -242,9 +329,21 @@ def _unpack(data: bytes) -> dict[str, Any]:
     return obj
 
 
-def decode(data: bytes, cls: type[M]) -> M:
-    """Decode and validate bytes as a ``cls`` message, raising only :class:`MessageError`."""
-    return from_map(_unpack(data), cls)
+def decode(data: bytes, cls: type[M], *, key: str | None = None) -> M:
+    """Decode and validate bytes as a ``cls`` message, raising only :class:`MessageError`.
+    With ``key`` (the zenoh key it came on) the body's ``rig`` must be the key's rig
+    (:class:`WrongRig`)."""
+    return from_map(_unpack(data), cls, key=key)
+
+
+def check_rig(msg: Message, key: str) -> None:
+    """:class:`WrongRig` unless ``key`` is ``meshguard/<msg.rig>/...``."""
+    try:
+        rig, _ = keys.parse(key)
+    except ValueError as exc:
+        raise WrongRig(str(exc)) from None
+    if rig != msg.rig:
+        raise WrongRig(f"rig = {msg.rig!r} in a message on {key!r} (rig {rig!r})")
 
 
 @dataclass(frozen=True)
@@ -252,7 +351,7 @@ class _Schema:
     fields: tuple[dataclasses.Field[Any], ...]
     hints: dict[str, Any]
     names: frozenset[str]
-    required: frozenset[str]  # fields without a default, and the header's t_ns
+    required: frozenset[str]  # fields without a default, and the header's epoch and t_ns
 
 
 _SCHEMAS: dict[type, _Schema] = {}
@@ -265,12 +364,12 @@ def _schema(cls: type[Message]) -> _Schema:
         required = {f.name for f in fields if f.default is dataclasses.MISSING
                     and f.default_factory is dataclasses.MISSING}
         _SCHEMAS[cls] = _Schema(fields, get_type_hints(cls), frozenset(f.name for f in fields),
-                                frozenset(required | {"t_ns"}))
+                                frozenset(required | {"t_ns", "epoch"}))
     return _SCHEMAS[cls]
 
 
-def from_map(obj: dict[str, Any], cls: type[M]) -> M:
-    """Validate a decoded map as a ``cls`` message."""
+def from_map(obj: dict[str, Any], cls: type[M], *, key: str | None = None) -> M:
+    """Validate a decoded map as a ``cls`` message (from ``key``, if given: see decode)."""
     if not isinstance(obj.get("type"), str) or obj["type"] != cls.TYPE:
         raise SchemaMismatch(f"type = {obj.get('type')!r}, expected {cls.TYPE!r}")
     v = obj.get("v")
@@ -291,6 +390,8 @@ def from_map(obj: dict[str, Any], cls: type[M]) -> M:
     except (TypeError, ValueError) as exc:
         raise SchemaMismatch(f"{cls.TYPE}: {exc}") from None
     msg.check()
+    if key is not None:
+        check_rig(msg, key)
     return msg
 
 
@@ -300,10 +401,13 @@ def from_map(obj: dict[str, Any], cls: type[M]) -> M:
 
 @dataclass(frozen=True, kw_only=True)
 class SampleBlock(Message):
-    """``sensor/accel``: B consecutive samples of the three accelerometers (m/s²).
+    """``sensor/accel``: B consecutive samples of C channels (1 ≤ C ≤ 16), in the units and
+    mountings that the sensor node's :class:`SensorInfo` gives for each row.
 
-    ``samples`` has shape (3, B), row i = sensor i at angle θ − 2πi/3. Sample j of the block
-    has global index ``first_index + j`` and shaft angle ``angle_rad + 2π j / samples_per_rev``.
+    ``samples`` has shape (C, B). For the plant (and the report) the rows are the three
+    tangential accelerometers on the gear (m/s²), row i at angle θ − 2πi/3. Sample j of the
+    block has global index ``first_index + j`` and shaft angle
+    ``angle_rad + 2π j / samples_per_rev``.
     """
 
     TYPE: ClassVar[str] = "sample_block"
@@ -315,19 +419,24 @@ class SampleBlock(Message):
 
     def check(self) -> None:
         super().check()
-        _range("first_index", self.first_index, 0, 2**62)
         _range("fs_hz", self.fs_hz, 1.0, 1e7)
         _range("samples_per_rev", self.samples_per_rev, 16, 65536)
         _range("angle_rad", self.angle_rad, -1e12, 1e12)
         _array_shape("samples", self.samples, 2)
-        if self.samples.shape[0] != 3 or not 1 <= self.samples.shape[1] <= 65536:
-            raise InvalidValue(f"samples shape {self.samples.shape}, expected (3, 1…65536)")
-        if np.max(np.abs(self.samples)) > 1e7:
-            raise InvalidValue("samples exceed 1e7 m/s² (sensor fault?)")
+        channels, n = self.samples.shape
+        if not 1 <= channels <= MAX_CHANNELS or not 1 <= n <= 65536:
+            raise InvalidValue(f"samples shape {self.samples.shape}, expected "
+                               f"(1…{MAX_CHANNELS}, 1…65536)")
+        _int_range("first_index", self.first_index, 0, MAX_SAMPLE_INDEX - n)
+        _bounded_array("samples", self.samples, 1e7)
 
     @property
     def n(self) -> int:
         return int(self.samples.shape[1])
+
+    @property
+    def channels(self) -> int:
+        return int(self.samples.shape[0])
 
     @property
     def rev(self) -> int:
@@ -336,10 +445,18 @@ class SampleBlock(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class SensorInfo(Message):
-    """Reply to a ``sensor/info`` query: what the sensor node is and how it samples."""
+    """Reply to a ``sensor/info`` query: what the sensor node is, how it samples, and what
+    each row of its sample blocks is.
+
+    Per channel (row) c, in the parallel fields ``channel_*``: its name, its mounting
+    (``gear_tangential``: tangential on the gear at ``channel_angle_deg`` of shaft angle from
+    sensor 0, as the report's three; ``housing``: on the gearbox housing, the angle then its
+    position around the shaft), the unit of its samples and its sensitivity (V per unit;
+    informational, the samples are already in the unit; 0 for a simulated sensor).
+    """
 
     TYPE: ClassVar[str] = "sensor_info"
-    source: str  # "plant" or "daq"
+    source: Source
     fs_hz: float
     samples_per_rev: int
     block_samples: int
@@ -351,6 +468,11 @@ class SensorInfo(Message):
     teeth: int
     speed_rpm: float
     next_index: int  # index of the next sample to be published
+    channel_names: tuple[str, ...]
+    channel_mountings: tuple[Mounting, ...]
+    channel_angles_deg: FloatArray
+    channel_units: tuple[str, ...]
+    channel_sensitivities: FloatArray
     late_drives: int = 0  # drives that arrived after their revolution had started
     rejected: int = 0  # drives rejected by validation
     lockstep_timeouts: int = 0
@@ -364,7 +486,40 @@ class SensorInfo(Message):
             _range(name, getattr(self, name), 1e-3, 10.0)
         _range("pressure_angle_deg", self.pressure_angle_deg, 0.0, 45.0)
         _range("gravity_m_per_s2", self.gravity_m_per_s2, 0.0, 100.0)
+        _int_range("teeth", self.teeth, 1, 10000)
         _range("speed_rpm", self.speed_rpm, 0.0, 60000.0)
+        _int_range("next_index", self.next_index, 0, MAX_SAMPLE_INDEX)
+        _counters(self, "late_drives", "rejected", "lockstep_timeouts")
+        self._check_channels()
+
+    def _check_channels(self) -> None:
+        c = len(self.channel_names)
+        if not 1 <= c <= MAX_CHANNELS:
+            raise InvalidValue(f"{c} channels, expected 1…{MAX_CHANNELS}")
+        texts = {"channel_names": self.channel_names, "channel_units": self.channel_units}
+        for name, values in texts.items():
+            if not all(isinstance(v, str) and 1 <= len(v) <= 32 for v in values):
+                raise InvalidValue(f"{name} = {values!r}: strings of 1–32 characters")
+        if len(set(self.channel_names)) != c:
+            raise InvalidValue(f"channel_names = {self.channel_names!r} repeat a name")
+        mountings = typing.get_args(Mounting)
+        if not all(isinstance(v, str) and v in mountings for v in self.channel_mountings):
+            raise InvalidValue(f"channel_mountings = {self.channel_mountings!r}: each one of "
+                               f"{list(mountings)}")
+        for name in ("channel_angles_deg", "channel_sensitivities"):
+            _array_shape(name, getattr(self, name), 1)
+        if not (len(self.channel_mountings) == len(self.channel_units) == c
+                == self.channel_angles_deg.shape[0] == self.channel_sensitivities.shape[0]):
+            raise InvalidValue("the channel_* fields do not all have one entry per channel")
+        if np.any(self.channel_angles_deg < 0) or np.any(self.channel_angles_deg >= 360):
+            raise InvalidValue("channel_angles_deg outside [0, 360)")
+        if np.any(self.channel_sensitivities < 0) or np.any(self.channel_sensitivities > 1e6):
+            raise InvalidValue("channel_sensitivities outside [0, 1e6]")
+
+    @property
+    def tangential_rows(self) -> tuple[int, ...]:
+        """Rows mounted ``gear_tangential``, in order."""
+        return tuple(i for i, m in enumerate(self.channel_mountings) if m == "gear_tangential")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -385,12 +540,12 @@ class ActuatorDrive(Message):
 
     def check(self) -> None:
         super().check()
-        _range("rev", self.rev, 0, 2**52)
+        _rev("rev", self.rev)
+        _int_range("command_seq", self.command_seq, -1, MAX_INT64)
         _array_shape("forces", self.forces, 2)
         if self.forces.shape[0] != 3 or not 16 <= self.forces.shape[1] <= 65536:
             raise InvalidValue(f"forces shape {self.forces.shape}, expected (3, spr)")
-        if np.max(np.abs(self.forces)) > 1e7:
-            raise InvalidValue("forces exceed 1e7 N")
+        _bounded_array("forces", self.forces, MAX_FORCE_N)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -404,45 +559,35 @@ class ControlCommand(Message):
     orders: tuple[int, ...]
     w_n: FloatArray  # (n_orders,) in-phase amplitudes, N
     v_n: FloatArray  # (n_orders,) quadrature amplitudes, N
-    mode: str
+    mode: Mode
 
     def check(self) -> None:
         super().check()
-        _range("apply_from_rev", self.apply_from_rev, 0, 2**52)
-        if not 1 <= len(self.orders) <= 64 or not all(
-                isinstance(o, int) and not isinstance(o, bool) and 1 <= o <= 32768
-                for o in self.orders):
-            raise InvalidValue(f"orders = {self.orders!r}: 1–64 integers in [1, 32768]")
-        for name in ("w_n", "v_n"):
-            arr = getattr(self, name)
-            _array_shape(name, arr, 1)
-            if arr.shape != (len(self.orders),):
-                raise InvalidValue(f"{name} shape {arr.shape} does not match orders")
-            if np.max(np.abs(arr), initial=0.0) > 1e7:
-                raise InvalidValue(f"{name} exceeds 1e7 N")
-        if self.mode not in ("off", "fixed", "adaptive", "safe"):
-            raise InvalidValue(f"mode = {self.mode!r}")
+        _rev("apply_from_rev", self.apply_from_rev)
+        _orders(self.orders)
+        _per_order(self, ("w_n", "v_n"), MAX_FORCE_N)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ControllerState(Message):
     """``control/state`` from the controller, once per revolution ``rev``.
 
-    Maps are keyed by the order as a decimal string. ``cost`` is the mean-square torsional
-    (mesh) acceleration error over the revolution, (m/s²)² (eq. 4.1); ``error_amplitude`` in
-    m/s²; ``command_w``/``command_v`` in N; ``path_re``/``path_im`` the secondary-path estimate
-    in (m/s²)/N.
+    Per-order arrays as in :class:`ControlCommand`: entry i belongs to ``orders[i]``.
+    ``cost`` is the mean-square torsional (mesh) acceleration error over the revolution,
+    (m/s²)² (eq. 4.1); ``error_amplitude`` in m/s²; ``command_w``/``command_v`` in N;
+    ``path_re``/``path_im`` the secondary-path estimate in (m/s²)/N.
     """
 
     TYPE: ClassVar[str] = "controller_state"
     rev: int
-    mode: str
+    mode: Mode
     cost: float
-    error_amplitude: dict[str, float]
-    command_w: dict[str, float]
-    command_v: dict[str, float]
-    path_re: dict[str, float]
-    path_im: dict[str, float]
+    orders: tuple[int, ...]
+    error_amplitude: FloatArray
+    command_w: FloatArray
+    command_v: FloatArray
+    path_re: FloatArray
+    path_im: FloatArray
     late: int
     rejected: int
     gaps: int
@@ -452,9 +597,12 @@ class ControllerState(Message):
 
     def check(self) -> None:
         super().check()
+        _rev("rev", self.rev)
         _range("cost", self.cost, 0.0, 1e300)
-        for name in ("error_amplitude", "command_w", "command_v", "path_re", "path_im"):
-            _finite_values(name, getattr(self, name))
+        _orders(self.orders)
+        _per_order(self, ("command_w", "command_v"), MAX_FORCE_N)
+        _per_order(self, ("error_amplitude", "path_re", "path_im"), 1e300)
+        _counters(self, "late", "rejected", "gaps")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -472,18 +620,21 @@ class AllocatorState(Message):
 
     def check(self) -> None:
         super().check()
-        _range("peak_force_n", self.peak_force_n, 0.0, math.inf)
-        _range("max_residual", self.max_residual, 0.0, math.inf)
+        _rev("rev", self.rev)
+        _range("peak_force_n", self.peak_force_n, 0.0, MAX_FORCE_N)
+        _range("max_residual", self.max_residual, 0.0, 1e300)
+        _counters(self, "rejected", "stale")
 
 
 @dataclass(frozen=True, kw_only=True)
 class Alert(Message):
-    """``monitor/alerts``: one alert. ``id`` is unique per rig and stable across restarts."""
+    """``monitor/alerts``: one alert. ``id`` is unique per rig, across restarts too (it
+    carries the monitor's epoch)."""
 
     TYPE: ClassVar[str] = "alert"
     id: str
-    kind: str  # tooth_fault, control_diverged, sensor_gap, actuator_saturation, watchdog, …
-    severity: str  # info, warning, alarm
+    kind: AlertKind
+    severity: Severity
     rev: int
     message: str
     evidence: dict[str, float]
@@ -494,8 +645,9 @@ class Alert(Message):
 
     def check(self) -> None:
         super().check()
-        if self.severity not in SEVERITY_RANK:
-            raise InvalidValue(f"severity = {self.severity!r}")
+        if not 1 <= len(self.id) <= 256:
+            raise InvalidValue(f"id of {len(self.id)} characters, expected 1–256")
+        _rev("rev", self.rev)
         _finite_values("evidence", self.evidence)
         if self.angle_deg is not None:
             _range("angle_deg", self.angle_deg, 0.0, 360.0)
@@ -504,6 +656,8 @@ class Alert(Message):
                 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
                            and math.isfinite(a) for a in self.angle_span_deg)):
             raise InvalidValue(f"angle_span_deg = {self.angle_span_deg!r}: two finite numbers")
+        if self.tooth is not None:
+            _int_range("tooth", self.tooth, 0, 9999)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -522,6 +676,7 @@ class Metrics(Message):
 
     def check(self) -> None:
         super().check()
+        _rev("rev", self.rev)
         _finite_values("values", self.values)
 
 
@@ -537,19 +692,30 @@ class TfdFrame(Message):
 
     TYPE: ClassVar[str] = "tfd_frame"
     rev: int
-    kernel: str  # "pwvd" or "swt"
-    signal: str  # "torsional" or "residual"
+    kernel: Kernel
+    signal: Signal
     order_max: float
     image: FloatArray = field(metadata={"wire_dtype": "<f4"})
 
     def check(self) -> None:
         super().check()
-        _positive("order_max", self.order_max)
+        _rev("rev", self.rev)
+        _range("order_max", self.order_max, 1e-6, 1e6)
         _array_shape("image", self.image, 2)
         if not all(1 <= n <= 4096 for n in self.image.shape):
             raise InvalidValue(f"image shape {self.image.shape}, expected (1…4096, 1…4096)")
         if np.max(np.abs(self.image)) > np.finfo(np.float32).max:
             raise InvalidValue("image exceeds the float32 range it is sent in")
+
+
+def tangential_channels(count: int = 3) -> dict[str, Any]:
+    """The ``channel_*`` fields of :class:`SensorInfo` for ``count`` tangential accelerometers
+    on the gear, row i at θ − 2πi/count (the report's three: 0°, 240°, 120°), in m/s²."""
+    return {"channel_names": tuple(f"accel{i}" for i in range(count)),
+            "channel_mountings": ("gear_tangential",) * count,
+            "channel_angles_deg": (-360.0 * np.arange(count) / count) % 360.0,
+            "channel_units": ("m/s^2",) * count,
+            "channel_sensitivities": np.zeros(count)}
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -559,11 +725,11 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 BY_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 
 
-def decode_any(data: bytes) -> Message:
+def decode_any(data: bytes, *, key: str | None = None) -> Message:
     """Decode a message of any known type (dispatch on its ``type`` field)."""
     obj = _unpack(data)
     name = obj.get("type")
     cls = BY_TYPE.get(name) if isinstance(name, str) else None
     if cls is None:
         raise SchemaMismatch(f"unknown message type {obj.get('type')!r}")
-    return from_map(obj, cls)
+    return from_map(obj, cls, key=key)

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import os
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO
 
 import pytest
 import zenoh
 
-from common.bus import client_config, router_config
+from common.bus import Bus, MemoryNetwork, ZenohBus, client_config, router_config
 from services import procs
 from services.procs import ROOT, free_port
 
@@ -87,3 +87,25 @@ def up_config(tmp_path: Path) -> str:
     path = tmp_path / "up.toml"
     path.write_text(f'[monitor]\ndata_dir = "{tmp_path / "data"}"\n')
     return str(path)
+
+
+BusFactory = Callable[[str], Bus]
+
+
+@pytest.fixture(params=["memory", "zenoh"])
+def make_bus(request: pytest.FixtureRequest) -> Iterator[BusFactory]:
+    """``make_bus(service)``: a bus for rig ``rig1``, all on one in-memory network or all
+    clients of one real router (the same test runs on both); closed at teardown."""
+    made: list[Bus] = []
+    network = MemoryNetwork()
+    endpoint = request.getfixturevalue("router") if request.param == "zenoh" else ""
+
+    def make(service: str) -> Bus:
+        bus: Bus = (network.bus("rig1", service) if request.param == "memory"
+                    else ZenohBus(endpoint, "rig1", service))
+        made.append(bus)
+        return bus
+
+    yield make
+    for bus in reversed(made):
+        bus.close()

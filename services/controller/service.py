@@ -29,14 +29,15 @@ import numpy as np
 from common import harmonic_control as hc
 from common import keys, sensors
 from common.allocation import max_force_ratio
-from common.bus import Bus, Inbox, SampleInbox
+from common.bus import Bus, Inbox, SampleInbox, ZenohBus
 from common.config import Config
-from common.messages import AllocatorState, ControlCommand, ControllerState
+from common.messages import AllocatorState, ControlCommand, ControllerState, bounded_force
 from common.revolution import Revolution
 
 log = logging.getLogger("meshguard.controller")
 HELLO_WAIT_S = 0.5
 HELLO_PERIOD_S = 1.0
+WAIT_S = 1.0  # longest wait for a block or a state before looking again
 IDENTIFY_MIN_EXCITATION = 1e-3  # m/s²: skip RLS updates whose predicted change is below this
 
 
@@ -126,6 +127,7 @@ class ControllerNode:
                                             theta_start=r.angle_rad)
         cost = hc.revolution_cost(error)
         mode, command = self.command_for(r.rev, coeffs, cost)
+        command = bounded_force(command)  # whatever the input, the command can be sent
         apply_from = r.rev + 1 + self.cfg.controller.delay_revs
         if self.inbox.backlog_samples() > self.cfg.controller.delay_revs * self.spr:
             # samples of revolution apply_from are already waiting: the command is late
@@ -133,14 +135,10 @@ class ControllerNode:
         self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
                           w_n=command.real.copy(), v_n=-command.imag, mode=mode)
         g_hat = self.state.g_hat
-        key = [str(o) for o in self.orders]
         self.state_pub.send(
-            ControllerState, rev=r.rev, mode=mode, cost=cost,
-            error_amplitude=dict(zip(key, map(float, np.abs(coeffs)), strict=True)),
-            command_w=dict(zip(key, map(float, command.real), strict=True)),
-            command_v=dict(zip(key, map(float, -command.imag), strict=True)),
-            path_re=dict(zip(key, map(float, g_hat.real), strict=True)),
-            path_im=dict(zip(key, map(float, g_hat.imag), strict=True)),
+            ControllerState, rev=r.rev, mode=mode, cost=cost, orders=self.orders,
+            error_amplitude=np.abs(coeffs), command_w=command.real.copy(),
+            command_v=-command.imag, path_re=g_hat.real.copy(), path_im=g_hat.imag.copy(),
             late=self.late, rejected=self.inbox.rejects.total,
             gaps=self.inbox.lost,
             clipped=bool(self.watch.limited_revs > 0), watchdog=self.watchdog,
@@ -160,7 +158,7 @@ class ControllerNode:
                 log.info("no samples yet: sent zero commands for revolutions 0–%d",
                          self.cfg.controller.delay_revs)
                 deadline = time.monotonic() + HELLO_PERIOD_S
-            time.sleep(0.01)
+            self.bus.wait(stop, max(0.0, deadline - time.monotonic()))
 
     def run(self, stop: threading.Event) -> None:
         self.hello(stop)
@@ -169,8 +167,10 @@ class ControllerNode:
                 msg = self.allocator.decode_one_of(raw, (AllocatorState, ControllerState))
                 if isinstance(msg, AllocatorState):
                     self.on_allocator(msg)
-            for rev in self.inbox.next_revolutions(timeout=0.05):
+            for rev in self.inbox.next_revolutions(timeout=0):  # one block
                 self.on_revolution(rev)
+            if not self.inbox.peek():
+                self.bus.wait(stop, WAIT_S)
         log.info("controller stopped: %d commands, %d late, %d rejected %s, %d gaps, %d "
                  "restarts after the allocator's watchdog", self.cmd_pub.seq, self.late,
                  self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.inbox.lost,
@@ -178,7 +178,7 @@ class ControllerNode:
 
 
 def run(cfg: Config, stop: threading.Event) -> int:
-    with Bus(cfg.bus.router_endpoint, cfg.rig, "controller") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "controller") as bus:
         node = ControllerNode(cfg, bus)
         c = cfg.controller
         log.info("controller up: rig %s, mode %s from rev %d, orders %s, μ = %g, identify %s",
