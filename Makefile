@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test check lint typecheck bench clean
+.PHONY: demo test check lint typecheck imports bench mutation clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -20,7 +20,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
-check: lint typecheck
+# the layers of pyproject.toml's [tool.importlinter]
+imports: $(STAMP)
+	$(VENV)/bin/lint-imports
+
+check: lint typecheck imports
 
 test: check
 	$(VENV)/bin/pytest
@@ -38,5 +42,18 @@ bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(BENCH_VENV)/bin/python bench/tfd_speed.py
 	$(PY) bench/control_loop.py --quick
 
+# mutation testing of common/ (pyproject.toml's [tool.mutmut]: which modules, which unit tests);
+# not part of `make test`: ≈ 20 min on 2 cores. `make mutation` resumes an interrupted run;
+# `$(VENV)/bin/mutmut browse` (or `mutmut show NAME`) shows the survivors.
+MUTATION_STAMP := $(VENV)/.mutation-stamp
+$(MUTATION_STAMP): $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test,mutation]'
+	touch $@
+
+mutation: $(MUTATION_STAMP)
+	$(VENV)/bin/mutmut run
+	$(VENV)/bin/mutmut results --all true > mutants/results.txt || true
+	$(PY) bench/mutation_score.py mutants/results.txt
+
 clean:
-	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache mutants

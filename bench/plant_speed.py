@@ -18,7 +18,8 @@ import numpy as np
 from common import stiffness
 from common.config import Config, override
 from common.gear_plant import GearPlant
-from common.rk4 import BlockOperator, MeshParameters, RevolutionMaps, rk4_reference
+from common.rk4 import BlockOperator, MeshParameters, RevolutionMaps
+from common.rk4_reference import rk4_reference
 
 
 def median_rate(fn: Callable[[], int], repeats: int) -> float:

@@ -272,8 +272,8 @@ def harmonic_waveform(coeffs: ArrayLike, orders: ArrayLike, theta: ArrayLike) ->
     Examples
     --------
     >>> import numpy as np
-    >>> harmonic_waveform([3 - 4j], [2], np.pi / 4).round(12)
-    4.0
+    >>> harmonic_waveform([3 - 4j], [2], np.array([0.0, np.pi / 4, np.pi / 2])).round(12)
+    array([ 3.,  4., -3.])
     """
     c = np.asarray(coeffs, dtype=np.complex128)
     n = np.asarray(orders, dtype=np.float64)

@@ -18,8 +18,8 @@ from common.rk4 import (
     RevolutionMaps,
     bandlimited_nodes,
     node_fractions,
-    rk4_reference,
 )
+from common.rk4_reference import rk4_reference
 from common.simulation import order_amplitudes, simulate
 
 CFG = Config()

@@ -18,6 +18,23 @@ def signal(n: int) -> np.ndarray:
     return np.vstack([np.arange(n) * (c + 1.0) for c in range(3)])
 
 
+def expected_revolutions(blocks: list[tuple[int, np.ndarray]], total: int) -> list[int]:
+    """The revolutions an assembler must emit for blocks arriving in this order (none lost, at
+    most a few revolutions open at once): r once its last sample has arrived, unless a later
+    revolution was completed by an earlier arrival (then r is given up)."""
+    arrival = np.full(total, -1)
+    for step, (first, blk) in enumerate(blocks):
+        arrival[first:first + blk.shape[1]] = step
+    done_at = {r: int(arrival[r * SPR:(r + 1) * SPR].max()) for r in range(total // SPR)}
+    return [r for r, t in done_at.items()
+            if all(t <= later for q, later in done_at.items() if q > r)]
+
+
+def feed_all(state: AssemblerState, blocks: list[tuple[int, np.ndarray]]) -> list[int]:
+    return [r.rev for first, blk in blocks
+            for r in feed(state, first, 2 * np.pi * first / SPR, blk)]
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(1, 50), min_size=1, max_size=40), st.randoms())
 def test_any_chunking_and_local_reordering_gives_the_same_revolutions(sizes: list[int],
@@ -41,8 +58,47 @@ def test_any_chunking_and_local_reordering_gives_the_same_revolutions(sizes: lis
     for rev, r in got.items():
         np.testing.assert_array_equal(r.samples, x[:, rev * SPR:(rev + 1) * SPR])
         assert abs(r.angle_rad - 2 * np.pi * rev) < 1e-9
+    # every revolution whose samples all came before a later one completed, in order
+    assert [r.rev for r in revs] == expected_revolutions(blocks, total)
     if not swapped:  # in order: every complete revolution, nothing dropped
         assert sorted(got) == list(range(complete)) and state.dropped == 0
+
+
+def test_out_of_order_blocks_within_a_revolution_complete_it() -> None:
+    x = signal(2 * SPR)
+    blocks = [(first, x[:, first:first + 8]) for first in (8, 0, 24, 16, 40, 32, 56, 48)]
+    state = AssemblerState(SPR)
+    assert feed_all(state, blocks) == [0, 1]
+    assert state.dropped == 0
+
+
+def test_a_late_block_spanning_two_revolutions_completes_both() -> None:
+    # the second block opens revolutions 0 and 1 before the first block of revolution 0 arrives
+    x = signal(2 * SPR)
+    blocks = [(24, x[:, 24:48]), (0, x[:, 0:24]), (48, x[:, 48:64])]
+    state = AssemblerState(SPR)
+    assert feed_all(state, blocks) == [0, 1]
+    assert state.dropped == 0
+
+
+def halves(revs: range) -> list[tuple[int, np.ndarray]]:
+    """The second half of each of ``revs``, then the first halves: all of them open at once."""
+    x = signal((revs.stop + 1) * SPR)
+    h = SPR // 2
+    return ([(r * SPR + h, x[:, r * SPR + h:(r + 1) * SPR]) for r in revs]
+            + [(r * SPR, x[:, r * SPR:r * SPR + h]) for r in revs])
+
+
+def test_four_revolutions_can_be_open_at_once() -> None:
+    state = AssemblerState(SPR)
+    assert feed_all(state, halves(range(4))) == [0, 1, 2, 3]
+    assert state.dropped == 0 and state.partial == {}
+
+
+def test_a_fifth_open_revolution_evicts_the_oldest() -> None:
+    state = AssemblerState(SPR)
+    assert feed_all(state, halves(range(5))) == [1, 2, 3, 4]
+    assert state.partial == {}
 
 
 def test_a_lost_block_drops_only_its_revolution() -> None:
