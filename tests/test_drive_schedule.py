@@ -30,6 +30,15 @@ def test_late_drive_applies_at_next_boundary_and_is_counted() -> None:
     assert np.all(s.start_revolution(6) == 2.0)
 
 
+def test_drive_for_the_next_revolution_is_on_time() -> None:
+    # addressed to exactly the first revolution not yet started: on time, not counted
+    s = DriveSchedule(16)
+    s.start_revolution(5)
+    assert not s.offer(6, drive(2.0), next_boundary_rev=6)
+    assert (s.late, s.received) == (0, 1)
+    assert np.all(s.start_revolution(6) == 2.0)
+
+
 def test_newest_due_drive_wins() -> None:
     s = DriveSchedule(16)
     s.offer(2, drive(1.0), next_boundary_rev=0)

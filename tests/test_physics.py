@@ -84,17 +84,23 @@ def dop853_acceleration(k: stiffness.Stiffness, force: float, revs: int) -> np.n
     return (force - c * v - k(w * t) * x) / m  # type: ignore[no-any-return]
 
 
-def test_default_rk4_agrees_with_dop853_to_0p1_percent() -> None:
-    """The default substeps keep orders 16/32/48 within 0.1 % of DOP853 (one step per sample
-    is several percent off: that is why the default is not 1)."""
+def test_default_rk4_agrees_with_dop853_to_1e_4() -> None:
+    """The default substeps keep orders 16/32/48 within 1·10⁻⁴ of DOP853, the README's figure
+    to its one significant digit (measured: 1.01·10⁻⁴ at order 16 with 4 steps per sample,
+    3.2·10⁻⁴ with 3, 2.4 % with one: that is why the default is 4)."""
     k = stiffness.healthy(G.k0_n_per_m, G.alpha, G.teeth)
     reference = order_amplitudes(dop853_acceleration(k, G.load_n, 3), G.samples_per_rev)
-    ours = order_amplitudes(simulate(CFG, 3).accel, G.samples_per_rev)
-    rel = np.abs(ours[list(MESH)] / reference[list(MESH)] - 1)
-    assert np.all(rel <= 1e-3), rel
-    one_step = order_amplitudes(simulate(override(CFG, integrator={"substeps_per_sample": 1}),
-                                         3).accel, G.samples_per_rev)
-    assert abs(one_step[16] / reference[16] - 1) > 0.01
+
+    def error(cfg: Config) -> np.ndarray:
+        ours = order_amplitudes(simulate(cfg, 3).accel, G.samples_per_rev)
+        return np.abs(ours[list(MESH)] / reference[list(MESH)] - 1)
+
+    tolerance = 1.1e-4  # 1·10⁻⁴ to one significant digit
+    rel = error(CFG)
+    assert np.all(rel <= tolerance), rel
+    # the tolerance tells the default from one substep fewer
+    assert error(override(CFG, integrator={"substeps_per_sample": 3}))[0] > 2 * tolerance
+    assert error(override(CFG, integrator={"substeps_per_sample": 1}))[0] > 0.02
 
 
 def test_block_operator_equals_plain_rk4() -> None:
