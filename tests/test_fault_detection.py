@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,20 @@ def test_baseline_is_robust_to_a_transient() -> None:
     assert not base.exceeds(1.2, sigma=6, factor=1.5, floor=0.0)
     assert base.exceeds(3.0, sigma=6, factor=1.5, floor=0.0)
     assert not base.exceeds(3.0, sigma=6, factor=1.5, floor=5.0)
+
+
+def test_learned_spread_of_gaussian_scatter_is_its_standard_deviation() -> None:
+    # the spread is 1.4826·MAD: the standard deviation σ for Gaussian scatter (the MAD alone
+    # would be 0.674 σ, and the alarm thresholds in σ would be a third too tight)
+    sigma, centre = 0.02, 0.5
+    learner = fd.BaselineLearner()
+    for value in np.random.default_rng(4).normal(centre, sigma, 4001):
+        learner = learner.add(float(value))
+    # read through the baseline file's format: names with units, as the monitor stores it
+    saved = json.loads(learner.baseline().to_json())
+    assert saved["residual_rms_m_per_s2"] == pytest.approx(centre, abs=0.05 * sigma)
+    assert saved["spread_m_per_s2"] == pytest.approx(sigma, rel=0.05)
+    assert saved["revs"] == 4001
 
 
 def test_hysteresis_raises_once_and_clears_after_quiet_revolutions() -> None:
