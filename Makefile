@@ -39,6 +39,7 @@ $(BENCH_VENV)/.installed-stamp: pyproject.toml
 bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(PY) bench/plant_speed.py
 	$(PY) bench/monitor_speed.py
+	$(PY) bench/controller_speed.py
 	$(BENCH_VENV)/bin/python bench/tfd_speed.py
 	$(PY) bench/control_loop.py --quick
 
@@ -52,8 +53,10 @@ $(MUTATION_STAMP): $(STAMP)
 
 mutation: $(MUTATION_STAMP)
 	$(VENV)/bin/mutmut run
-	$(VENV)/bin/mutmut results --all true > mutants/results.txt || true
-	$(PY) bench/mutation_score.py mutants/results.txt
+	@echo "per module: killed / timeout / survived / no tests / total"
+	@$(VENV)/bin/mutmut results --all true | awk '{ split($$1, a, "."); m = a[2]; \
+	    n[m]++; s[m " " $$2]++ } END { for (m in n) printf "%-18s %4d %4d %4d %4d %5d\n", m, \
+	    s[m " killed"], s[m " timeout"], s[m " survived"], s[m " no"], n[m] }' | sort
 
 clean:
 	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache mutants

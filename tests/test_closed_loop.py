@@ -190,7 +190,9 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
     rec = wait_for(lambda r: 29 in r.controller, 60, recorder)
     assert all(np.abs(d.forces).max() == 0.0 for d in rec.drives.values())
     assert rec.controller[29].rejected >= len(bad_blocks)
-    assert rec.allocator[-1].rejected >= len(bad) - 1  # the Nyquist one counts as "value" too
+    # each bad command counted once: four fail to parse; the Nyquist one parses (its seq 0
+    # reads as a publisher restart, so it is not stale) and the allocator rejects its orders
+    assert (rec.allocator[-1].rejected, rec.allocator[-1].stale) == (len(bad), 0)
     time.sleep(0.1)
 
 

@@ -5,7 +5,6 @@ identification and divergence detection."""
 from __future__ import annotations
 
 import math
-import timeit
 from functools import lru_cache
 from typing import Any
 
@@ -403,20 +402,7 @@ def test_closed_loop_on_the_sampled_oscillator(measurement: Measurement, identif
         assert np.any(last > 1e3 * first)
 
 
-# --- speed and validation -----------------------------------------------------------------
-
-def test_update_and_projection_take_microseconds() -> None:
-    ctl = HarmonicController(orders=ORDERS, identify=True)
-    state = ctl.initial_state(G_TRUE)
-    error = np.random.default_rng(0).standard_normal(SPR)
-    e = revolution_coefficients(error, ORDERS, spr=SPR)
-    n = 200
-    update_s = min(timeit.repeat(lambda: ctl.update(state, e), number=n, repeat=5)) / n
-    project_s = min(timeit.repeat(lambda: revolution_coefficients(error, ORDERS, spr=SPR),
-                                  number=n, repeat=5)) / n
-    assert update_s < 250e-6
-    assert project_s < 100e-6
-
+# --- validation (timings: bench/controller_speed.py) ------------------------------------
 
 def test_controller_validates_its_configuration() -> None:
     with pytest.raises(ValueError, match="step_size"):
