@@ -28,6 +28,24 @@ def test_late_drive_applies_at_next_boundary_and_is_counted() -> None:
     assert s.late == 1
     assert np.all(s.current == 0.0)
     assert np.all(s.start_revolution(6) == 2.0)
+    assert s.offer(2, drive(3.0), next_boundary_rev=7)
+    assert (s.late, s.received) == (2, 2)
+
+
+def test_before_any_drive_the_schedule_holds_zero_force() -> None:
+    s = DriveSchedule(16)
+    assert not s.has_drive_for(0)
+    held = s.start_revolution(0)
+    assert held.shape == (3, 16) and np.all(held == 0.0)
+    assert (s.late, s.received) == (0, 0)
+
+
+def test_the_held_drive_counts_as_a_drive_for_its_own_revolution() -> None:
+    # lockstep waits on has_drive_for(rev): the drive already applied to rev is one
+    s = DriveSchedule(16)
+    s.offer(3, drive(1.0), next_boundary_rev=0)
+    s.start_revolution(3)
+    assert s.has_drive_for(3) and not s.has_drive_for(4)
 
 
 def test_drive_for_the_next_revolution_is_on_time() -> None:
@@ -44,5 +62,6 @@ def test_newest_due_drive_wins() -> None:
     s.offer(2, drive(1.0), next_boundary_rev=0)
     s.offer(3, drive(2.0), next_boundary_rev=0)
     s.offer(9, drive(3.0), next_boundary_rev=0)
+    assert (s.late, s.received) == (0, 3)
     assert np.all(s.start_revolution(4) == 2.0)
     assert s.has_drive_for(9) and not s.has_drive_for(10)

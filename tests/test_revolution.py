@@ -111,3 +111,11 @@ def test_a_lost_block_drops_only_its_revolution() -> None:
         out += feed(state, first, 0.0, x[:, first:first + 8])
     assert [r.rev for r in out] == [0, 2, 3]
     assert state.dropped == 1
+
+
+def test_a_repeated_block_does_not_emit_its_revolution_twice() -> None:
+    x = signal(2 * SPR)
+    state = AssemblerState(SPR)
+    blocks = [(0, x[:, :SPR]), (0, x[:, :SPR]), (16, x[:, 16:SPR]), (SPR, x[:, SPR:])]
+    assert feed_all(state, blocks) == [0, 1]
+    assert state.partial == {} and state.dropped == 0
