@@ -60,6 +60,19 @@ def test_healthy_residual_has_no_fault_signature() -> None:
     assert a.residual_rms < 1e-6
 
 
+def test_the_swt_cross_check_comes_with_the_images() -> None:
+    """The SWT's location of the crack (its energy trails the crack by the ringing) is
+    computed with the images, and not at all without them."""
+    accel = simulate(CRACKED, 3).accel[-512:]
+    a = analyse_revolution(accel, CRACKED)
+    assert a.swt_location is not None and 180.0 <= a.swt_location.angle_deg <= 225.0
+    assert fd.tooth_index(a.swt_location.angle_deg, 16) in (8, 9)
+    np.testing.assert_array_equal(a.orders, np.arange(256.0))
+    quick = analyse_revolution(accel, CRACKED, images=False)
+    assert quick.swt_location is None and quick.images == {}
+    assert quick.location == a.location
+
+
 def test_locate_handles_wraparound() -> None:
     s = np.zeros(360)
     s[[355, 5]] = 1.0

@@ -15,7 +15,7 @@ from scipy.signal import hilbert
 
 from common import tfd
 from common.config import Config
-from common.monitoring import RevolutionAnalysis, analyse_revolution
+from common.monitoring import RevolutionAnalysis, analyse_revolution, periodic_analytic
 
 CFG = Config()
 SPR = CFG.gear.samples_per_rev
@@ -66,3 +66,9 @@ def test_the_torsional_image_is_the_middle_of_three_periods() -> None:
     middle = tfr[:, (column >= SPR) & (column < 2 * SPR)]
     got = analyse(x).images[KERNEL, "torsional"]
     np.testing.assert_allclose(got, middle, rtol=0, atol=1e-9 * np.abs(middle).max())
+
+
+@pytest.mark.parametrize("n", [512, 511])
+def test_periodic_analytic_is_the_hilbert_analytic_signal(n: int) -> None:
+    x = np.random.default_rng(n).standard_normal(n)
+    np.testing.assert_allclose(periodic_analytic(np.fft.rfft(x), n), hilbert(x), atol=1e-12)

@@ -52,13 +52,38 @@ def run_revs(p: MeshParameters, k: stiffness.Stiffness, nodes: np.ndarray, revs:
     return states  # type: ignore[no-any-return]
 
 
-@pytest.mark.parametrize("alpha", [0.05, 0.2, 0.5, 0.9])
+@pytest.mark.parametrize("alpha", [0.0, 0.05, 0.2, 0.5, 0.9])
 def test_compliance_coefficients_match_fourier_series(alpha: float) -> None:
     """Eq. 2.18 against the numerical Fourier series of 1/(1 + α cos θ) (eq. 2.17)."""
     theta = 2 * np.pi * np.arange(4096) / 4096
     spectrum = np.fft.rfft(1.0 / (1.0 + alpha * np.cos(theta))) / theta.size
     numeric = np.concatenate([[spectrum[0].real], 2 * spectrum[1:9].real])
     assert np.allclose(cf.compliance_coefficients(alpha, 8), numeric, rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("alpha", [1.0, -0.1, math.nan])
+def test_compliance_coefficients_need_alpha_in_0_1(alpha: float) -> None:
+    with pytest.raises(ValueError, match="alpha"):
+        cf.compliance_coefficients(alpha, 4)
+
+
+def test_harmonic_coefficients_do_not_depend_on_how_many_are_asked_for() -> None:
+    c = cf.harmonic_coefficients(0.3, 1.0, 0.2, 6)
+    for n_max in range(4):
+        np.testing.assert_allclose(cf.harmonic_coefficients(0.3, 1.0, 0.2, n_max),
+                                   c[:n_max + 1], rtol=1e-14)
+
+
+def test_lti_steady_state_with_the_cancelling_force_is_the_static_deflection() -> None:
+    """Eq. 2.22's ΔF = α F cos Nθ leaves x = F/k0 (no vibration at all, eq. 2.21)."""
+    alpha = 0.2
+    t = np.arange(512) / 5120.0
+    x, acc = cf.lti_steady_state(t, mass_kg=G.mass_kg, damping_ratio=G.damping_ratio,
+                                 k0_n_per_m=G.k0_n_per_m, alpha=alpha, teeth=G.teeth,
+                                 shaft_rad_per_s=2 * math.pi * G.shaft_hz, load_n=G.load_n,
+                                 delta_f_n=cf.force_ratio(alpha) * G.load_n)
+    np.testing.assert_allclose(x, G.load_n / G.k0_n_per_m, rtol=1e-12)
+    assert np.abs(acc).max() < 1e-9 * G.load_n / G.mass_kg
 
 
 @pytest.mark.parametrize("alpha", [0.01, 0.2, 0.6])
@@ -131,6 +156,9 @@ def test_lti_steady_state_where_it_holds() -> None:
     ours = order_amplitudes(sim.accel, G.samples_per_rev)[16]
     lti = order_amplitudes(acc, G.samples_per_rev)[16]
     assert ours == pytest.approx(lti, rel=2 * alpha)
+    # and in phase: the complex order-16 coefficients of the last revolution
+    ours_c, lti_c = (np.fft.rfft(a[-G.samples_per_rev:])[16] for a in (sim.accel, acc))
+    assert abs(ours_c - lti_c) < 2 * alpha * abs(lti_c)
     # the LTI first-harmonic phase agrees too
     p1 = np.angle(np.fft.rfft(sim.accel[-G.samples_per_rev:])[16])
     p2 = np.angle(np.fft.rfft(acc)[16])
