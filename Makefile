@@ -59,4 +59,4 @@ mutation: $(MUTATION_STAMP)
 	    s[m " killed"], s[m " timeout"], s[m " survived"], s[m " no"], n[m] }' | sort
 
 clean:
-	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache mutants
+	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache .import_linter_cache mutants
