@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -193,7 +192,6 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
     # each bad command counted once: four fail to parse; the Nyquist one parses (its seq 0
     # reads as a publisher restart, so it is not stale) and the allocator rejects its orders
     assert (rec.allocator[-1].rejected, rec.allocator[-1].stale) == (len(bad), 0)
-    time.sleep(0.1)
 
 
 def test_controller_restarts_from_zero_after_the_allocators_watchdog(
