@@ -107,6 +107,21 @@ def test_learned_spread_of_gaussian_scatter_is_its_standard_deviation() -> None:
     assert saved["revs"] == 4001
 
 
+def test_a_baseline_file_round_trips_and_bad_ones_are_refused() -> None:
+    base = fd.BaselineLearner().add(1.0).add(1.2).add(0.9).baseline()
+    assert fd.Baseline.from_json(base.to_json()) == base
+    good = json.loads(base.to_json())
+    for bad in ["not json", "[]", json.dumps({**good, "revs": "many"}),
+                json.dumps({k: v for k, v in good.items() if k != "spread_m_per_s2"}),
+                json.dumps({**good, "residual_rms_m_per_s2": float("nan")}),
+                json.dumps({**good, "residual_rms_m_per_s2": -1.0}),
+                json.dumps({**good, "spread_m_per_s2": -0.1}),
+                json.dumps({**good, "spread_m_per_s2": float("inf")}),
+                json.dumps({**good, "revs": 0})]:
+        with pytest.raises(ValueError, match="baseline"):
+            fd.Baseline.from_json(bad)
+
+
 def test_hysteresis_raises_once_and_clears_after_quiet_revolutions() -> None:
     h = fd.Hysteresis(clear_revs=3)
     changes = []

@@ -15,7 +15,12 @@ from scipy.signal import hilbert
 
 from common import tfd
 from common.config import Config
-from common.monitoring import RevolutionAnalysis, analyse_revolution, periodic_analytic
+from common.monitoring import (
+    RevolutionAnalysis,
+    analyse_revolution,
+    image_db,
+    periodic_analytic,
+)
 
 CFG = Config()
 SPR = CFG.gear.samples_per_rev
@@ -72,3 +77,16 @@ def test_the_torsional_image_is_the_middle_of_three_periods() -> None:
 def test_periodic_analytic_is_the_hilbert_analytic_signal(n: int) -> None:
     x = np.random.default_rng(n).standard_normal(n)
     np.testing.assert_allclose(periodic_analytic(np.fft.rfft(x), n), hilbert(x), atol=1e-12)
+
+
+def test_image_db_averages_rows_and_clips_at_the_floor() -> None:
+    tfr = np.zeros((7, 3))  # 7 rows → 3 rows of 2 (the odd last row left out)
+    tfr[0:2, 0] = [4.0, -4.0]  # the magnitude is averaged: 4
+    tfr[2:4, 1] = 0.4  # 0.4: -10 dB re 4
+    tfr[4:6, 2] = 4e-9  # far below the floor
+    tfr[6, :] = 1e3  # the dropped row does not set the peak
+    db = image_db(tfr, n_orders=3, floor_db=-30.0)
+    np.testing.assert_allclose(db, [[0.0, -30.0, -30.0], [-30.0, -10.0, -30.0],
+                                    [-30.0, -30.0, -30.0]], atol=1e-12)
+    assert np.all(image_db(np.zeros((4, 2)), n_orders=2) == -60.0)  # the default floor
+    assert image_db(np.zeros((4, 2)), n_orders=2).shape == (2, 2)
