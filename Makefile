@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test check lint typecheck bench clean
+.PHONY: demo test check lint typecheck imports bench mutation clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -20,7 +20,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
-check: lint typecheck
+# the layers of pyproject.toml's [tool.importlinter]
+imports: $(STAMP)
+	$(VENV)/bin/lint-imports
+
+check: lint typecheck imports
 
 test: check
 	$(VENV)/bin/pytest
@@ -35,9 +39,25 @@ $(BENCH_VENV)/.installed-stamp: pyproject.toml
 bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(PY) bench/plant_speed.py
 	$(PY) bench/monitor_speed.py
+	$(PY) bench/controller_speed.py
 	$(BENCH_VENV)/bin/python bench/tfd_speed.py
 	$(PY) bench/control_micro.py --quick
 	$(PY) bench/control_loop.py --quick
 
+# mutation testing of common/ (pyproject.toml's [tool.mutmut]: which modules, which unit tests);
+# not part of `make test`: ≈ 20 min on 2 cores. `make mutation` resumes an interrupted run;
+# `$(VENV)/bin/mutmut browse` (or `mutmut show NAME`) shows the survivors.
+MUTATION_STAMP := $(VENV)/.mutation-stamp
+$(MUTATION_STAMP): $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test,mutation]'
+	touch $@
+
+mutation: $(MUTATION_STAMP)
+	$(VENV)/bin/mutmut run
+	@echo "per module: killed / timeout / survived / no tests / total"
+	@$(VENV)/bin/mutmut results --all true | awk '{ split($$1, a, "."); m = a[2]; \
+	    n[m]++; s[m " " $$2]++ } END { for (m in n) printf "%-18s %4d %4d %4d %4d %5d\n", m, \
+	    s[m " killed"], s[m " timeout"], s[m " survived"], s[m " no"], n[m] }' | sort
+
 clean:
-	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache .import_linter_cache mutants

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -190,8 +189,9 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
     rec = wait_for(lambda r: 29 in r.controller, 60, recorder)
     assert all(np.abs(d.forces).max() == 0.0 for d in rec.drives.values())
     assert rec.controller[29].rejected >= len(bad_blocks)
-    assert rec.allocator[-1].rejected >= len(bad) - 1  # the Nyquist one counts as "value" too
-    time.sleep(0.1)
+    # each bad command counted once: four fail to parse; the Nyquist one parses (its seq 0
+    # reads as a publisher restart, so it is not stale) and the allocator rejects its orders
+    assert (rec.allocator[-1].rejected, rec.allocator[-1].stale) == (len(bad), 0)
 
 
 def test_controller_restarts_from_zero_after_the_allocators_watchdog(

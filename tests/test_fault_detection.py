@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,19 @@ def test_healthy_residual_has_no_fault_signature() -> None:
     assert a.residual_rms < 1e-6
 
 
+def test_the_swt_cross_check_comes_with_the_images() -> None:
+    """The SWT's location of the crack (its energy trails the crack by the ringing) is
+    computed with the images, and not at all without them."""
+    accel = simulate(CRACKED, 3).accel[-512:]
+    a = analyse_revolution(accel, CRACKED)
+    assert a.swt_location is not None and 180.0 <= a.swt_location.angle_deg <= 225.0
+    assert fd.tooth_index(a.swt_location.angle_deg, 16) in (8, 9)
+    np.testing.assert_array_equal(a.orders, np.arange(256.0))
+    quick = analyse_revolution(accel, CRACKED, images=False)
+    assert quick.swt_location is None and quick.images == {}
+    assert quick.location == a.location
+
+
 def test_locate_handles_wraparound() -> None:
     s = np.zeros(360)
     s[[355, 5]] = 1.0
@@ -77,6 +91,35 @@ def test_baseline_is_robust_to_a_transient() -> None:
     assert not base.exceeds(1.2, sigma=6, factor=1.5, floor=0.0)
     assert base.exceeds(3.0, sigma=6, factor=1.5, floor=0.0)
     assert not base.exceeds(3.0, sigma=6, factor=1.5, floor=5.0)
+
+
+def test_learned_spread_of_gaussian_scatter_is_its_standard_deviation() -> None:
+    # the spread is 1.4826·MAD: the standard deviation σ for Gaussian scatter (the MAD alone
+    # would be 0.674 σ, and the alarm thresholds in σ would be a third too tight)
+    sigma, centre = 0.02, 0.5
+    learner = fd.BaselineLearner()
+    for value in np.random.default_rng(4).normal(centre, sigma, 4001):
+        learner = learner.add(float(value))
+    # read through the baseline file's format: names with units, as the monitor stores it
+    saved = json.loads(learner.baseline().to_json())
+    assert saved["residual_rms_m_per_s2"] == pytest.approx(centre, abs=0.05 * sigma)
+    assert saved["spread_m_per_s2"] == pytest.approx(sigma, rel=0.05)
+    assert saved["revs"] == 4001
+
+
+def test_a_baseline_file_round_trips_and_bad_ones_are_refused() -> None:
+    base = fd.BaselineLearner().add(1.0).add(1.2).add(0.9).baseline()
+    assert fd.Baseline.from_json(base.to_json()) == base
+    good = json.loads(base.to_json())
+    for bad in ["not json", "[]", json.dumps({**good, "revs": "many"}),
+                json.dumps({k: v for k, v in good.items() if k != "spread_m_per_s2"}),
+                json.dumps({**good, "residual_rms_m_per_s2": float("nan")}),
+                json.dumps({**good, "residual_rms_m_per_s2": -1.0}),
+                json.dumps({**good, "spread_m_per_s2": -0.1}),
+                json.dumps({**good, "spread_m_per_s2": float("inf")}),
+                json.dumps({**good, "revs": 0})]:
+        with pytest.raises(ValueError, match="baseline"):
+            fd.Baseline.from_json(bad)
 
 
 def test_hysteresis_raises_once_and_clears_after_quiet_revolutions() -> None:
