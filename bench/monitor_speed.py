@@ -106,10 +106,17 @@ def main() -> None:
     for name, seconds in rows:
         print(f"{name:42s} {seconds * 1e3:8.3f}")
     total = ((every - 1) * rows[-2][1] + rows[-1][1]) / every
+    imaged_s = rows[-1][1]
     print(f"mean per revolution with images every {every} revolutions: {total * 1e3:.3f} ms")
-    print(f"real-time factor for one rig: {rev_s / total:.0f} × (goal ≥ 200 ×: "
-          f"{'met' if rev_s / total >= 200 else 'NOT met'}); with images every revolution "
-          f"{rev_s / rows[-1][1]:.0f} ×")
+    print(f"real-time factor for one rig: {rev_s / total:.0f} ×; with images every revolution "
+          f"{rev_s / imaged_s:.0f} × (goal ≥ 200 ×: "
+          f"{'met' if rev_s / imaged_s >= 200 else 'NOT met'})")
+    # what a revolution with images would cost if its four TFDs and the SWT cross-check took
+    # no time at all: the work around them (the location, indicators and frame encoding)
+    floor_s = rows[-2][1] + dict(rows)["encode metrics + 4 TFD frames"]
+    print(f"floor: without the TFDs a revolution with images still takes {floor_s * 1e3:.3f} ms "
+          f"(revolution without images + encoding of the frames) -> at most "
+          f"{rev_s / floor_s:.0f} ×; the TFDs add {(imaged_s - floor_s) * 1e3:.3f} ms")
     if baseline is not None:
         print(f"baseline: two full-resolution tftb pseudo-WVDs per revolution take "
               f"{baseline * 1e3:.1f} ms ({baseline / total:.0f} × our whole revolution)")

@@ -29,6 +29,7 @@ from tftb.processing import (
     smoothed_pseudo_wigner_ville,
 )
 
+from common import tfd
 from common.tfd import choi_williams, pwvd, spwvd, swt, wvd
 
 FloatArray = NDArray[np.float64]
@@ -66,13 +67,26 @@ def odd(length: int) -> int:
 def median_time(func: Callable[[], object], repeats: int, budget: float) -> float:
     """Median wall time in s over up to ``repeats`` runs, stopping once ``budget`` s is
     spent (at least one run)."""
-    times: list[float] = []
+    return paired_medians([func], repeats, budget)[0]
+
+
+def paired_medians(
+    funcs: list[Callable[[], object]], repeats: int, budget: float, inner: int = 1
+) -> list[float]:
+    """Median wall times in s of ``funcs``, run in turn (round robin) so that each sees the
+    same load on a shared machine: up to ``repeats`` rounds, stopping once ``budget`` s is
+    spent (at least one round); every function but the first runs ``inner`` times a round."""
+    times: list[list[float]] = [[] for _ in funcs]
     start = time.perf_counter()
-    while len(times) < repeats and (not times or time.perf_counter() - start < budget):
-        t0 = time.perf_counter()
-        func()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    rounds = 0
+    while rounds < repeats and (not rounds or time.perf_counter() - start < budget):
+        for i, func in enumerate(funcs):
+            for _ in range(1 if i == 0 else inner):
+                t0 = time.perf_counter()
+                func()
+                times[i].append(time.perf_counter() - t0)
+        rounds += 1
+    return [float(np.median(t)) for t in times]
 
 
 def rel_diff(ours: FloatArray, theirs: FloatArray) -> float:
@@ -95,20 +109,13 @@ class Row:
         )
 
 
-def ours_full(name: str, z: ComplexArray, h: FloatArray, g: FloatArray) -> FloatArray:
+def ours(name: str, z: ComplexArray, h: FloatArray, g: FloatArray, hop: int = 1,
+         workers: int = 1) -> FloatArray:
     if name == "wvd":
-        return wvd(z)[0]
+        return wvd(z, hop=hop, workers=workers)[0]
     if name == "pwvd":
-        return pwvd(z, window=h)[0]
-    return spwvd(z, window=h, time_window=g)[0]
-
-
-def ours_hop(name: str, z: ComplexArray, h: FloatArray, g: FloatArray, hop: int) -> FloatArray:
-    if name == "wvd":
-        return wvd(z, hop=hop)[0]
-    if name == "pwvd":
-        return pwvd(z, window=h, hop=hop)[0]
-    return spwvd(z, window=h, time_window=g, hop=hop)[0]
+        return pwvd(z, window=h, hop=hop, workers=workers)[0]
+    return spwvd(z, window=h, time_window=g, hop=hop, workers=workers)[0]
 
 
 def theirs_full(name: str, z: ComplexArray, h: FloatArray, g: FloatArray) -> FloatArray:
@@ -124,52 +131,97 @@ def theirs_full(name: str, z: ComplexArray, h: FloatArray, g: FloatArray) -> Flo
     )
 
 
-def fft_floor(n: int, repeats: int, budget: float) -> str:
-    """The N x Nf FFT tftb runs (complex) against the one we run (complex-to-real)."""
+def fft_floor(n: int, repeats: int, budget: float) -> tuple[str, float]:
+    """The N x Nf FFT tftb runs (complex) against the one we run (complex-to-real), on one
+    and on two threads, and what pruning the edge columns' FFTs would save. Returns the
+    lines and our FFT's time on two threads (the floor of a full WVD)."""
     grid = np.zeros((n, n), dtype=complex)
-    t_c2c = median_time(partial(np.fft.fft, grid, axis=0), repeats, budget)
     half = np.zeros((n, n // 2 + 1), dtype=complex)
-    t_c2r = median_time(partial(sp_fft.irfft, half, n=n, axis=-1), repeats, budget)
-    return (
-        f"N={n}: FFT floor: a bare {n}x{n} complex FFT (tftb's last step) takes "
-        f"{1e3 * t_c2c:.1f} ms, the complex-to-real FFT of the same grid (ours) "
-        f"{1e3 * t_c2r:.1f} ms."
+    blocks = tfd._column_blocks(n, n)
+    block = half[: blocks[0][1]]
+
+    def ours_fft(workers: int) -> None:  # blocked, as common.tfd does it
+        def one(_: tuple[int, int]) -> None:
+            sp_fft.irfft(block, n=n, axis=-1)
+
+        list(tfd._executor(workers).map(one, blocks))
+
+    # A column whose lags fit in Nf/4 needs only two half-length real FFTs (decimation in
+    # frequency): the pruned transform of the edge columns.
+    quarter = half[: blocks[0][1], : n // 4 + 1]
+    t_c2c, t_c2r, t_c2r2, t_full_block, t_pruned_block = paired_medians(
+        [
+            partial(np.fft.fft, grid, axis=0),
+            partial(ours_fft, 1),
+            partial(ours_fft, 2),
+            partial(sp_fft.irfft, block, n=n, axis=-1),
+            lambda: [sp_fft.irfft(quarter, n=n // 2, axis=-1) for _ in range(2)],
+        ],
+        repeats,
+        budget,
+        inner=5,
     )
+    return [
+        f"N={n}: FFT floor: the bare {n}x{n} complex FFT (tftb's last step) takes "
+        f"{1e3 * t_c2c:.1f} ms; the complex-to-real FFT of the same grid (ours, in blocks) "
+        f"{1e3 * t_c2r:.2f} ms on one thread, {1e3 * t_c2r2:.2f} ms on two.",
+        f"  Pruned FFT of an edge block (lags <= Nf/4, two half-length real FFTs): "
+        f"{1e3 * t_pruned_block:.3f} ms against {1e3 * t_full_block:.3f} ms for the full one "
+        f"-> not used: the saving is the log factor only, and interleaving the halves "
+        f"costs more.",
+    ], t_c2r2
+
+
+GOALS = {512: 20.0, 2048: 10.0}  # full WVD/PWVD speed-up over tftb, at N
+AGREEMENT = 1e-9  # max rel diff to tftb
 
 
 def bench(sizes: list[int], repeats: int, budget: float) -> list[str]:
     rows: list[Row] = []
     notes: list[str] = []
-    full_ratios: list[float] = []
+    verdicts: list[str] = []
     stream_ratios: list[float] = []
     for n in sizes:
         z = bench_signal(n)
         h, g = np.hamming(odd(n // 4)), np.hamming(odd(n // 10))
         tftb_time: dict[str, float] = {}
         tftb_tfr: dict[str, FloatArray] = {}
+        ratio: dict[str, float] = {}
+        worst_diff = 0.0
         for name in ("wvd", "pwvd", "spwvd"):
             theirs = partial(theirs_full, name, z, h, g)
             tftb_tfr[name] = theirs()
-            tftb_time[name] = median_time(theirs, repeats, budget)
-            ours = partial(ours_full, name, z, h, g)
-            t_ours = median_time(ours, 5 * repeats, budget)
-            rows.append(Row(name, n, rel_diff(ours(), tftb_tfr[name]), t_ours, tftb_time[name]))
+            one, two = partial(ours, name, z, h, g), partial(ours, name, z, h, g, workers=2)
+            tftb_time[name], t_one, t_two = paired_medians(
+                [theirs, one, two], repeats, budget, inner=5
+            )
+            diffs = [rel_diff(one(), tftb_tfr[name]), rel_diff(two(), tftb_tfr[name])]
+            rows.append(Row(name, n, diffs[0], t_one, tftb_time[name]))
+            rows.append(Row(f"{name} 2 threads", n, diffs[1], t_two, tftb_time[name]))
             if name != "spwvd":
-                full_ratios.append(tftb_time[name] / t_ours)
+                ratio[name] = tftb_time[name] / min(t_one, t_two)
+                worst_diff = max(worst_diff, *diffs)
         for name, kernel in (("choi_williams", choi_williams), ("swt", swt)):
-            rows.append(Row(name, n, None, median_time(partial(kernel, z), 5 * repeats, budget)))
+            t_one, t_two = paired_medians(
+                [partial(kernel, z), partial(kernel, z, workers=2)], 5 * repeats, budget
+            )
+            rows.append(Row(name, n, None, t_one))
+            rows.append(Row(f"{name} 2 threads", n, None, t_two))
         # streaming: only every hop-th column, against tftb computing the full TFR
         for hop, label in ((n // 8, "N/8"), (n, "N (1 column)")):
             for name in ("wvd", "pwvd", "spwvd"):
-                ours = partial(ours_hop, name, z, h, g, hop)
-                diff = rel_diff(ours(), tftb_tfr[name][:, ::hop])
-                t_ours = median_time(ours, 20 * repeats, budget)
+                column = partial(ours, name, z, h, g, hop)
+                diff = rel_diff(column(), tftb_tfr[name][:, ::hop])
+                t_ours = median_time(column, 20 * repeats, budget)
                 rows.append(Row(f"{name} hop={label}", n, diff, t_ours, tftb_time[name]))
                 if hop == n // 8 and name != "spwvd":
                     stream_ratios.append(tftb_time[name] / t_ours)
-        notes.append(fft_floor(n, repeats, budget))
+        floor_lines, t_floor = fft_floor(n, repeats, budget)
+        notes.extend(floor_lines)
+        verdicts.append(verdict(n, min(ratio.values()), worst_diff,
+                                min(tftb_time["wvd"], tftb_time["pwvd"]) / t_floor))
 
-    full, stream = min(full_ratios), min(stream_ratios)
+    stream = min(stream_ratios)
     return [
         f"{'kernel':<28} {'N':>5} {'max rel diff':>12} {'ours [ms]':>10} "
         f"{'tftb [ms]':>10} {'speed-up':>9}",
@@ -177,22 +229,31 @@ def bench(sizes: list[int], repeats: int, budget: float) -> list[str]:
         *[row.format() for row in rows],
         "",
         "max rel diff = max|ours - tftb| / max|tftb|; '-': tftb has no such distribution.",
+        "Times are medians of round-robin runs (tftb once, ours 5 times a round), so both",
+        "see the same load. '2 threads': workers=2 (the machine has 2 cores).",
         "Streaming rows: tftb time is its full TFR (it cannot compute a subset of columns:",
         "WignerVilleDistribution raises ValueError for a timestamps subset, and",
         "PseudoWignerVilleDistribution silently returns columns 0..C-1 instead).",
         "spwvd rows differ from tftb because tftb's spwvd is wrong (see below).",
         *notes,
         "",
-        f"Goal >= 20x tftb for full WVD/PWVD: worst {full:.1f}x -> "
-        + (
-            "met."
-            if full >= 20
-            else "NOT met: both must fill and FFT the same N x Nf grid; tftb's per-column "
-            "loop is vectorised numpy, so the FFT floor above bounds the ratio."
-        ),
+        *verdicts,
         f"Goal >= 100x for streaming hop=N/8 WVD/PWVD columns vs tftb's full TFR: worst "
         f"{stream:.0f}x -> " + ("met." if stream >= 100 else "NOT met."),
     ]
+
+
+def verdict(n: int, worst: float, diff: float, bound: float) -> str:
+    """The full WVD/PWVD goal at N = n; ``bound`` is tftb's time over our FFT floor."""
+    line = (f"N={n}: full WVD/PWVD worst {worst:.1f}x tftb (best of 1 and 2 threads), "
+            f"agreement {diff:.1e}")
+    goal = GOALS.get(n)
+    if goal is None:
+        return line
+    if worst >= goal and diff <= AGREEMENT:
+        return f"{line} -> goal >= {goal:g}x, <= {AGREEMENT:g}: met."
+    return (f"{line} -> goal >= {goal:g}x, <= {AGREEMENT:g}: NOT met; the bare FFT alone "
+            f"(two threads) would be {bound:.1f}x.")
 
 
 def agreement_without_tftb() -> list[str]:

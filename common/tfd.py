@@ -32,6 +32,11 @@ each time column is contiguous.
 the number of columns, which is what a streaming monitor needs. The returned ``t`` is
 ``n / fs`` (seconds; sample indices for the default ``fs = 1``) and ``f`` is in Hz.
 
+The columns are computed in blocks that fit a core's cache: a block's lag products (strided
+views of the zero-padded signal, no index gathers) are formed only up to that block's
+longest lag support ``max L_n`` -- short in the edge blocks -- then transformed and written
+straight into their columns of the result. ``workers`` threads share the blocks.
+
 Marginals of the discrete WVD
 -----------------------------
 * Frequency sum, every column: ``sum_k WVD[k, n] = Nf |z[n]|^2`` exactly (only the lag
@@ -58,6 +63,10 @@ References
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from functools import cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -94,14 +103,15 @@ def _positive_int(name: str, value: object, minimum: int = 1) -> int:
 
 
 def _common_options(
-    n: int, hop: int, n_fbins: int | None, fs: float
-) -> tuple[int, int, float, IntArray]:
-    """Validate the options; return ``(hop, Nf, fs, column sample indices)``."""
+    n: int, hop: int, n_fbins: int | None, fs: float, workers: int
+) -> tuple[int, int, float, IntArray, int]:
+    """Validate the options; return ``(hop, Nf, fs, column sample indices, workers)``."""
     hop = _positive_int("hop", hop)
     nf = n if n_fbins is None else _positive_int("n_fbins", n_fbins)
     if not (isinstance(fs, int | float | np.floating) and np.isfinite(fs) and fs > 0):
         raise ValueError(f"Parameter {fs=} is not a finite number > 0!")
-    return hop, nf, float(fs), np.arange(0, n, hop, dtype=np.intp)
+    workers = _positive_int("workers", workers)
+    return hop, nf, float(fs), np.arange(0, n, hop, dtype=np.intp), workers
 
 
 def _odd_window(name: str, window: int | ArrayLike | None, default_length: int) -> FloatArray:
@@ -150,6 +160,36 @@ def _sigma(sigma: float) -> float:
 # --------------------------------------------------------------------------------------
 # Shared lag-kernel / FFT core
 # --------------------------------------------------------------------------------------
+def _padded(z: ComplexArray, before: int, after: int) -> ComplexArray:
+    """``z`` with ``before`` zeros in front and ``after`` zeros behind."""
+    zp = np.zeros(before + z.size + after, dtype=np.complex128)
+    zp[before : before + z.size] = z
+    return zp
+
+
+def _lag_products(
+    zp: ComplexArray, zp_conj: ComplexArray, origin: int, first: int, step: int,
+    out: ComplexArray,
+) -> ComplexArray:
+    """Fill ``out[c, t, m] = z[n - m] * conj(z[n + m])`` (that is ``R[n, -m]``) at
+    ``n = first + c step - t``, where ``zp`` (and its conjugate ``zp_conj``) is ``z``
+    zero-padded with ``z[0]`` at index ``origin``, far enough for every index to stay inside.
+
+    Both factors are strided views of the padded signal (no gather), so writing ``out`` is
+    the only pass over memory.
+    """
+    itemsize = zp.itemsize
+    offset = (origin + first) * itemsize  # element n = first of z
+    strides = (step * itemsize, -itemsize)
+    ahead: ComplexArray = np.ndarray(  # conj(z[first + c step - t + m])
+        out.shape, np.complex128, zp_conj, offset, (*strides, itemsize)
+    )
+    behind: ComplexArray = np.ndarray(  # z[first + c step - t - m]
+        out.shape, np.complex128, zp, offset, (*strides, -itemsize)
+    )
+    return np.multiply(ahead, behind, out=out)
+
+
 def _reversed_kernel(
     z: ComplexArray,
     first: int,
@@ -157,28 +197,15 @@ def _reversed_kernel(
     max_lag: int,
     out: ComplexArray,
 ) -> ComplexArray:
-    """Fill ``out[c, t, m] = z[n - m] * conj(z[n + m])`` (that is ``R[n, -m]``) at
-    ``n = first + c step - t``; ``out`` has shape ``(columns, taps, max_lag + 1)``.
+    """:func:`_lag_products` of ``z`` into ``out`` of shape ``(columns, taps, max_lag + 1)``.
 
-    Samples outside ``z`` count as zero, which enforces the edge limit on the lag. Only the
-    requested centres are touched: both factors are strided views of the zero-padded
-    signal (all indices stay inside it), so writing ``out`` is the only pass over memory.
+    Samples outside ``z`` count as zero, which enforces the edge limit on the lag.
     """
     count, taps = out.shape[0], out.shape[1]
     lowest, highest = first - (taps - 1), first + step * (count - 1)
     before = max_lag + max(0, -lowest)
-    zp = np.zeros(before + max(z.size, highest + 1) + max_lag, dtype=np.complex128)
-    zp[before : before + z.size] = z
-    itemsize = zp.itemsize
-    shape = (count, taps, max_lag + 1)
-    offset = (before + first) * itemsize  # element n = first of z
-    ahead: ComplexArray = np.ndarray(  # conj(z[first + c step - t + m])
-        shape, np.complex128, zp.conj(), offset, (step * itemsize, -itemsize, itemsize)
-    )
-    behind: ComplexArray = np.ndarray(  # z[first + c step - t - m]
-        shape, np.complex128, zp, offset, (step * itemsize, -itemsize, -itemsize)
-    )
-    return np.multiply(ahead, behind, out=out)
+    zp = _padded(z, before, max(0, highest + 1 - z.size) + max_lag)
+    return _lag_products(zp, zp.conj(), before, first, step, out)
 
 
 def _max_lag(half_window: FloatArray | None, n_fbins: int, n: int) -> int:
@@ -222,30 +249,90 @@ def _smoothed_kernel(
     out *= np.divide(1.0, den, out=np.zeros_like(den), where=den != 0)
 
 
+# A block of columns is filled and transformed while it stays in a core's L2 cache (about
+# 1 MiB here: the half spectrum, 16 B per lag, and the real column, 8 B per bin).
+_BLOCK_BYTES = 1 << 20
+
+# (first column, end column) -> (that block's lag spectrum R[n, -m] for m = 0 .. Nf/2,
+# number of leading lags that may be non-zero; the rest must be zero)
+BlockFill = Callable[[int, int], tuple[ComplexArray, int]]
+
+
+def _column_blocks(count: int, n_fbins: int) -> list[tuple[int, int]]:
+    size = max(1, _BLOCK_BYTES // (32 * (n_fbins // 2 + 1)))
+    return [(c, min(c + size, count)) for c in range(0, count, size)]
+
+
+@cache
+def _executor(workers: int) -> ThreadPoolExecutor:
+    """One pool per worker count, made on first use and kept for the process (numpy's
+    products and scipy's FFTs release the GIL, so the blocks run in parallel)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="tfd")
+
+
 def _lag_fft(
-    spectrum: ComplexArray, half_window: FloatArray | None, n_lags: int, n_fbins: int
+    fill: BlockFill,
+    count: int,
+    half_window: FloatArray | None,
+    n_fbins: int,
+    workers: int,
 ) -> FloatArray:
-    """Lag DFT of the columns ``spectrum[c, m] = R[n_c, -m]`` (zero beyond ``n_lags``).
+    """Lag DFT of the columns ``spectrum[c, m] = R[n_c, -m]`` that ``fill`` gives block by
+    block; returns ``(Nf, count)``, Fortran-ordered, each column written once in place.
 
     ``R`` is Hermitian in ``m``, so ``sum_m h[m] R[n, m] e^{-j 2 pi k m / Nf}`` is real and
     equals the unscaled inverse real FFT of ``h[m] R[n, -m]``, ``m >= 0``. The real FFT
     keeps only the real part of the Nyquist lag: the ``w_m = 1/2`` rule of the module
-    docstring. Returns ``(Nf, columns)``; ``spectrum`` is overwritten.
+    docstring. The blocks' spectra are overwritten. With ``workers > 1`` the blocks are
+    shared among that many threads.
     """
-    if half_window is not None:
-        spectrum[:, :n_lags] *= half_window[:n_lags]
-    tfr: FloatArray = sp_fft.irfft(spectrum, n=n_fbins, axis=-1, norm="forward").T
+    tfr: FloatArray = np.empty((n_fbins, count), order="F")
+    columns = tfr.T  # C-ordered view: row c is column c of tfr
+
+    def transform(block: tuple[int, int]) -> None:
+        spectrum, n_lags = fill(*block)
+        if half_window is not None:
+            spectrum[:, :n_lags] *= half_window[:n_lags]
+        columns[block[0] : block[1]] = sp_fft.irfft(spectrum, n=n_fbins, axis=-1,
+                                                    norm="forward")
+
+    blocks = _column_blocks(count, n_fbins)
+    if workers == 1 or len(blocks) == 1:
+        for block in blocks:
+            transform(block)
+    else:
+        for _ in _executor(workers).map(transform, blocks):
+            pass  # re-raises a worker's exception here
     return tfr
 
 
 def _wigner(
-    z: ComplexArray, step: int, count: int, half_window: FloatArray | None, n_fbins: int
+    z: ComplexArray,
+    step: int,
+    count: int,
+    half_window: FloatArray | None,
+    n_fbins: int,
+    workers: int,
 ) -> FloatArray:
-    """(Pseudo) Wigner-Ville columns of ``z`` at ``n = 0, step, 2 step, ...``."""
+    """(Pseudo) Wigner-Ville columns of ``z`` at ``n = 0, step, 2 step, ...``.
+
+    Each block of columns forms its lag products only up to its own longest lag support
+    ``max L_n`` (short near the signal's edges); the lags beyond stay zero.
+    """
     lag = _max_lag(half_window, n_fbins, z.size)
-    spectrum = np.zeros((count, n_fbins // 2 + 1), dtype=np.complex128)
-    _reversed_kernel(z, 0, step, lag, spectrum[:, None, : lag + 1])
-    return _lag_fft(spectrum, half_window, lag + 1, n_fbins)
+    highest = step * (count - 1)
+    zp = _padded(z, lag, max(0, highest + 1 - z.size) + lag)
+    zp_conj = zp.conj()
+    centres = step * np.arange(count)
+    support = np.minimum(np.minimum(centres, z.size - 1 - centres), lag)
+
+    def fill(first: int, end: int) -> tuple[ComplexArray, int]:
+        n_lags = int(support[first:end].max()) + 1
+        spectrum = np.zeros((end - first, n_fbins // 2 + 1), dtype=np.complex128)
+        _lag_products(zp, zp_conj, lag, step * first, step, spectrum[:, None, :n_lags])
+        return spectrum, n_lags
+
+    return _lag_fft(fill, count, half_window, n_fbins, workers)
 
 
 def _axes(columns: IntArray, n_fbins: int, fs: float) -> tuple[FloatArray, FloatArray]:
@@ -262,11 +349,12 @@ def _smoothed(
     hop: int,
     n_fbins: int | None,
     fs: float,
+    workers: int,
 ) -> TFRResult:
     """Shared body of :func:`spwvd` (``sigma is None``) and :func:`choi_williams`."""
     sigma = None if sigma is None else _sigma(sigma)
     z = analytic(x)
-    hop, nf, fs, cols = _common_options(z.size, hop, n_fbins, fs)
+    hop, nf, fs, cols, workers = _common_options(z.size, hop, n_fbins, fs, workers)
     h = _lag_half_window(window, nf)
     g = _time_window(time_window, nf)
     lag = _max_lag(h, nf, z.size)
@@ -280,14 +368,23 @@ def _smoothed(
         kernel[:, 1:] = g[:, None] * np.exp(-sigma * (taps[:, None] / (4.0 * lags)) ** 2)
     spectrum = np.zeros((cols.size, nf // 2 + 1), dtype=np.complex128)
     _smoothed_kernel(z, hop, lag, kernel, spectrum[:, : lag + 1])
-    return (_lag_fft(spectrum, h, lag + 1, nf), *_axes(cols, nf, fs))
+
+    def fill(first: int, end: int) -> tuple[ComplexArray, int]:
+        return spectrum[first:end], lag + 1
+
+    return (_lag_fft(fill, cols.size, h, nf, workers), *_axes(cols, nf, fs))
 
 
 # --------------------------------------------------------------------------------------
 # Public kernels
 # --------------------------------------------------------------------------------------
 def wvd(
-    x: ArrayLike, *, hop: int = 1, n_fbins: int | None = None, fs: float = 1.0
+    x: ArrayLike,
+    *,
+    hop: int = 1,
+    n_fbins: int | None = None,
+    fs: float = 1.0,
+    workers: int = 1,
 ) -> TFRResult:
     r"""Wigner-Ville distribution (eq. 5.1), discretised as in the module docstring.
 
@@ -305,6 +402,9 @@ def wvd(
         Number of frequency bins ``Nf`` (lag-DFT length); default ``N``.
     fs : float, default 1.0
         Sampling frequency in Hz; sets the units of ``t`` (s) and ``f`` (Hz).
+    workers : int, default 1
+        Threads sharing the blocks of columns (products and FFTs release the GIL); the
+        result does not depend on it.
 
     Returns
     -------
@@ -330,8 +430,8 @@ def wvd(
     0.125
     """
     z = analytic(x)
-    hop, nf, fs, cols = _common_options(z.size, hop, n_fbins, fs)
-    return (_wigner(z, hop, cols.size, None, nf), *_axes(cols, nf, fs))
+    hop, nf, fs, cols, workers = _common_options(z.size, hop, n_fbins, fs, workers)
+    return (_wigner(z, hop, cols.size, None, nf, workers), *_axes(cols, nf, fs))
 
 
 def pwvd(
@@ -341,6 +441,7 @@ def pwvd(
     hop: int = 1,
     n_fbins: int | None = None,
     fs: float = 1.0,
+    workers: int = 1,
 ) -> TFRResult:
     r"""Pseudo Wigner-Ville distribution (eq. 5.3): the WVD with a lag window ``h``.
 
@@ -356,7 +457,7 @@ def pwvd(
         for a symmetric Hamming window, or an odd-length real array centred on lag 0.
         Default: Hamming of length ``n_fbins // 4`` rounded up to odd (tftb's default). It
         is normalised to ``h[0] = 1`` and only its even part matters.
-    hop, n_fbins, fs
+    hop, n_fbins, fs, workers
         As in :func:`wvd`.
 
     Returns
@@ -373,9 +474,9 @@ def pwvd(
     ((256, 8), 0.25)
     """
     z = analytic(x)
-    hop, nf, fs, cols = _common_options(z.size, hop, n_fbins, fs)
+    hop, nf, fs, cols, workers = _common_options(z.size, hop, n_fbins, fs, workers)
     h = _lag_half_window(window, nf)
-    return (_wigner(z, hop, cols.size, h, nf), *_axes(cols, nf, fs))
+    return (_wigner(z, hop, cols.size, h, nf, workers), *_axes(cols, nf, fs))
 
 
 def spwvd(
@@ -386,6 +487,7 @@ def spwvd(
     hop: int = 1,
     n_fbins: int | None = None,
     fs: float = 1.0,
+    workers: int = 1,
 ) -> TFRResult:
     r"""Smoothed pseudo Wigner-Ville distribution (separable time and lag smoothing).
 
@@ -405,7 +507,7 @@ def spwvd(
     time_window : int or array_like, optional
         Time-smoothing window ``g`` (odd length, non-negative). Default: Hamming of length
         ``n_fbins // 10`` rounded up to odd (tftb's default). Its scale is irrelevant.
-    hop, n_fbins, fs
+    hop, n_fbins, fs, workers
         As in :func:`wvd`.
 
     Returns
@@ -428,7 +530,7 @@ def spwvd(
     >>> float(f[np.argmax(tfr[:, 4])])
     0.25
     """
-    return _smoothed(x, window, time_window, None, hop, n_fbins, fs)
+    return _smoothed(x, window, time_window, None, hop, n_fbins, fs, workers)
 
 
 def choi_williams(
@@ -440,6 +542,7 @@ def choi_williams(
     hop: int = 1,
     n_fbins: int | None = None,
     fs: float = 1.0,
+    workers: int = 1,
 ) -> TFRResult:
     r"""Choi-Williams distribution [2]_ in the windowed form of tftb's ``tfrcw``.
 
@@ -463,7 +566,7 @@ def choi_williams(
         Kernel width parameter (dimensionless, > 0); ``sigma -> inf`` tends to :func:`spwvd`.
     window, time_window
         Lag window ``h`` and time window ``g``, as in :func:`spwvd`.
-    hop, n_fbins, fs
+    hop, n_fbins, fs, workers
         As in :func:`wvd`.
 
     Returns
@@ -480,7 +583,7 @@ def choi_williams(
     >>> float(f[np.argmax(tfr[:, 1])])
     0.125
     """
-    return _smoothed(x, window, time_window, sigma, hop, n_fbins, fs)
+    return _smoothed(x, window, time_window, sigma, hop, n_fbins, fs, workers)
 
 
 def swt(
@@ -490,6 +593,7 @@ def swt(
     hop: int = 1,
     n_fbins: int | None = None,
     fs: float = 1.0,
+    workers: int = 1,
 ) -> TFRResult:
     r"""Sliced Wigner trispectrum (eqs 5.4-5.8 on the slice ``w1 = -w2 = w3 = w``).
 
@@ -510,7 +614,7 @@ def swt(
         real array), normalised to ``h[0] = 1``. Default ``None``: no lag window, lags
         limited only by the signal and ``n_fbins`` -- the SWT of eq. 5.7 itself. The lags
         of ``y`` reach ``N - 1``, so the untruncated SWT needs ``n_fbins >= 2N - 1``.
-    hop, n_fbins, fs
+    hop, n_fbins, fs, workers
         As in :func:`wvd`; column ``n`` is at time ``n / fs`` of ``x``.
 
     Returns
@@ -557,8 +661,8 @@ def swt(
     0.125
     """
     z = analytic(x)
-    hop, nf, fs, cols = _common_options(z.size, hop, n_fbins, fs)
+    hop, nf, fs, cols, workers = _common_options(z.size, hop, n_fbins, fs, workers)
     h = None if window is None else _lag_half_window(window, nf)
     n_fft = sp_fft.next_fast_len(2 * z.size - 1)
     y = sp_fft.ifft(sp_fft.fft(z, n_fft) ** 2)[: 2 * z.size - 1]  # linear z * z
-    return (_wigner(y, 2 * hop, cols.size, h, nf), *_axes(cols, nf, fs))
+    return (_wigner(y, 2 * hop, cols.size, h, nf, workers), *_axes(cols, nf, fs))

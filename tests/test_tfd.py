@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 import pytest
@@ -230,6 +231,59 @@ def test_swt_is_wvd_of_self_convolution_at_even_times() -> None:
 
 
 # --------------------------------------------------------------------------------------
+# Column blocks (each with its own lag limit) and worker threads
+# --------------------------------------------------------------------------------------
+def _few_columns_per_block(monkeypatch: pytest.MonkeyPatch, nf: int, columns: int) -> None:
+    """Shrink the cache budget so that a block holds ``columns`` columns of ``nf`` bins."""
+    monkeypatch.setattr(tfd, "_BLOCK_BYTES", 32 * (nf // 2 + 1) * columns)
+    assert tfd._column_blocks(10 * columns, nf)[0] == (0, columns)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+@pytest.mark.parametrize(("n", "nf", "window"), [(48, 48, None), (41, 64, 21), (40, 24, 9)])
+def test_blocks_and_workers_match_direct_sum(
+    monkeypatch: pytest.MonkeyPatch, workers: int, n: int, nf: int, window: int | None
+) -> None:
+    """Blocks of 3 columns: the edge blocks form products only up to their own short lag
+    support, the middle ones up to the window's; threads share the blocks."""
+    _few_columns_per_block(monkeypatch, nf, 3)
+    z = _random_analytic(np.random.default_rng(n + workers), n)
+    h = np.ones(2 * (nf // 2) + 1) if window is None else hamming(window)
+    ref = reference_tfd(z, nf, h).real
+    kernel = wvd if window is None else partial(pwvd, window=window)
+    for hop in (1, 2, 5):
+        tfr, _, _ = kernel(z, n_fbins=nf, hop=hop, workers=workers)
+        assert tfr.flags.f_contiguous
+        assert _rel_err(tfr, ref[:, ::hop]) < 1e2 * EPS
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_blocked_smoothed_kernels_and_swt_match_direct_sums(
+    monkeypatch: pytest.MonkeyPatch, workers: int
+) -> None:
+    n = 36
+    _few_columns_per_block(monkeypatch, n, 4)
+    z = _random_analytic(np.random.default_rng(17), n)
+    h, g = hamming(13), hamming(7)
+    ref = reference_tfd(z, n, h, g).real
+    assert _rel_err(spwvd(z, window=13, time_window=7, workers=workers)[0], ref) < 1e2 * EPS
+    ref = reference_tfd(z, n, h, g, cw_kernel(0.7)).real
+    cw = choi_williams(z, sigma=0.7, window=13, time_window=7, workers=workers)[0]
+    assert _rel_err(cw, ref) < 1e2 * EPS
+    _few_columns_per_block(monkeypatch, 20, 2)
+    w = z[:10]
+    assert _rel_err(swt(w, n_fbins=20, workers=workers)[0], reference_swt(w, 20).real) < 1e2 * EPS
+
+
+def test_workers_give_identical_columns(monkeypatch: pytest.MonkeyPatch) -> None:
+    _few_columns_per_block(monkeypatch, 256, 8)
+    z = _random_analytic(np.random.default_rng(6), 256)
+    one = pwvd(z, workers=1)[0]
+    np.testing.assert_array_equal(pwvd(z, workers=2)[0], one)
+    np.testing.assert_array_equal(pwvd(z, workers=2)[0], pwvd(z, workers=7)[0])
+
+
+# --------------------------------------------------------------------------------------
 # Invariants
 # --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("nf", [64, 31, 20])
@@ -399,6 +453,7 @@ def test_tfd_agrees_with_tftb_python_port() -> None:
         ({"time_window": 0}, "Parameter time_window=0 is not an odd integer >= 1!"),
         ({"time_window": -np.ones(3)}, "non-negative with a positive sum"),
         ({"sigma": 0.0}, "Parameter sigma=0.0 is not a finite number > 0!"),
+        ({"workers": 0}, "Parameter workers=0 is not an integer >= 1!"),
     ],
 )
 def test_invalid_options_are_rejected(kwargs: dict[str, object], message: str) -> None:
