@@ -31,6 +31,7 @@ examples:
   meshguard up --control adaptive --control-start-rev 10   # router + every service
   meshguard status
   meshguard alerts --rig '*'                # live fault alerts; --history for the past
+  meshguard figures --out figures/          # the report's figures as PNGs + their numbers
 """
 
 
@@ -163,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     echo.add_argument("--timeout", type=float, metavar="S",
                       help="give up after S seconds (exit 1 if --count not reached)")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
+
+    from services import figures
+
+    figures.register(sub)
     return parser
 
 
@@ -360,8 +365,9 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    handler = getattr(args, "handler", None) or COMMANDS[args.command]
     try:
-        return COMMANDS[args.command](args)
+        return int(handler(args))
     except ConfigError as exc:
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
         return 2
