@@ -128,7 +128,7 @@ def _draw(fig: Any, ax: Any, panel: Any) -> None:
             ax.plot(s.x, s.y, label=s.label or None, linewidth=0.8 if dashed else 1.0,
                     linestyle="--" if dashed else "-", color="0.5" if dashed else None)
         if any(s.label for s in panel.series):
-            ax.legend(fontsize=8, loc="upper right", ncol=len(panel.series), framealpha=0.8)
+            ax.legend(fontsize=8, loc="best", ncol=2, framealpha=0.8)
         if panel.log_y:
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
