@@ -353,10 +353,6 @@ def figure_3_2(*, r_m: float = 0.1, r0_m: float = 0.15, phi_deg: float = 20.0,
 # --------------------------------------------------------------------------------------
 # Figures 6.1–6.4: the simulated gear
 # --------------------------------------------------------------------------------------
-def _natural_order(cfg: Config) -> float:
-    return cfg.gear.natural_order
-
-
 def _dominant_order(result: SimResult) -> int:
     amp = order_amplitudes(result.accel, result.samples_per_rev)
     return int(np.argmax(amp[1:]) + 1)
@@ -428,7 +424,7 @@ def figure_6_2(*, revs: int = 10, hop: int = 4) -> list[Figure]:
     last = _last_rev(free.accel, spr)
     wvd_db, wvd_lin = tfd_image(last, "wvd", hop=hop)
     swt_db, swt_lin = tfd_image(last, "swt", hop=hop)
-    natural = _natural_order(cfg)
+    natural = cfg.gear.natural_order
     band = (natural - 25.0, natural + 25.0)
     amp = order_amplitudes(free.accel, spr)
     orders = np.arange(amp.size)
@@ -501,7 +497,7 @@ def figure_6_3(*, revs: int = 10) -> list[Figure]:
     free = simulate(cfg, revs)
     amp = order_amplitudes(free.accel, g.samples_per_rev)
     dominant = _dominant_order(free)
-    natural = _natural_order(cfg)
+    natural = cfg.gear.natural_order
     strongest = [int(o) for o in np.argsort(amp[1:])[::-1][:3] + 1]
     return [
         Figure("6.3a", "Stiffness function of Dalpiaz and Meneghetti (two half-sines per mesh "

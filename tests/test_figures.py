@@ -93,3 +93,21 @@ def test_key_numbers_match_the_closed_forms(results: dict[str, Any]) -> None:
     # the fault is located at the crack (180°–200°, ringing after each step)
     for fig in ("6.2c", "6.2d"):
         assert 180.0 <= number(results, fig, "fault angle") <= 225.0, fig
+
+
+def test_parametric_sweep_matches_the_lti_closed_form_for_small_alpha() -> None:
+    """For small α eq. 2.11 is nearly LTI: ξ ≈ f + Re(C_1 e^{jNΛτ} / (1 − r² + j2ζr)), so the
+    peak-to-peak is 2|C_1|/|1 − r² + j2ζr| with C_1 = a_1 f (eq. 2.21b) — and with
+    Δf = α f it vanishes (eq. 2.22)."""
+    from common.report_figures import parametric_peak_to_peak
+
+    alpha, zeta = 0.01, 0.05
+    ratio = np.array([0.3, 0.7, 1.6])
+    pp = parametric_peak_to_peak(ratio, alpha=alpha, damping_ratio=zeta, force_fraction=0.0,
+                                 steps=8192)
+    a = closed_forms.compliance_coefficients(alpha, 1)
+    expected = 2 * abs(a[1]) / np.abs(1 - ratio**2 + 2j * zeta * ratio)
+    np.testing.assert_allclose(pp, expected, rtol=0.03)  # O(α) coupling to order 2 NΛ
+    cancelled = parametric_peak_to_peak(ratio, alpha=alpha, damping_ratio=zeta,
+                                        force_fraction=1.0, steps=8192)
+    assert np.all(cancelled < 1e-6 * expected)
