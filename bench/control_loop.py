@@ -347,7 +347,7 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
         record = rev >= warmup
         angle = 2 * np.pi * rev
         inputs = {name: readings(loop.state.applied, rev) for name, loop in loops.items()}
-        node_samples = readings(node.state.applied, rev)
+        node_samples = readings(node.control.law.applied, rev)
         blocks = [Received("k", SampleBlock(
             rig=RIG, seq=rev * (spr // block) + j, first_index=rev * spr + j * block,
             fs_hz=g.fs_hz, samples_per_rev=spr, angle_rad=angle + 2 * np.pi * j * block / spr,
@@ -417,7 +417,7 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
         f"  results agree: max |E_rfft − E_ours| = {deviation['fft']:.1e}, "
         f"|E_python − E_ours| = {deviation['py']:.1e} m/s²; controller node ends in mode "
         f"{node.mode_for(n_revs)!r}, |C| = "
-        f"{', '.join(f'{abs(v):.0f}' for v in node.state.command)} N",
+        f"{', '.join(f'{abs(v):.0f}' for v in node.control.law.command)} N",
     ]
     return "\n".join(lines)
 

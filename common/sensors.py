@@ -55,3 +55,17 @@ def fuse(trig: tuple[FloatArray, FloatArray], sensors: FloatArray, gravity_m_per
     centre_x = (2.0 / 3.0) * np.sum(sensors * sin, axis=0)
     centre_y = (2.0 / 3.0) * np.sum(sensors * cos, axis=0) - gravity_m_per_s2
     return torsional, centre_x, centre_y
+
+
+def mesh_acceleration(samples: FloatArray, *, start_angle_rad: float, sensor_radius_m: float,
+                      pitch_radius_m: float, pressure_angle_deg: float,
+                      gravity_m_per_s2: float) -> FloatArray:
+    """The mesh acceleration x'' (m/s², shape (spr,)) over one revolution from the three
+    readings ``samples`` (3, spr) m/s², sample k at shaft angle ``start_angle_rad + 2πk/spr``:
+    the torsional part of :func:`fuse` divided by :func:`torsional_gain`."""
+    spr = samples.shape[1]
+    theta = start_angle_rad + 2 * np.pi * np.arange(spr) / spr
+    torsional, _, _ = fuse(sensor_trig(theta), samples, gravity_m_per_s2)
+    mesh: FloatArray = torsional / torsional_gain(sensor_radius_m, pitch_radius_m,
+                                                  pressure_angle_deg)
+    return mesh

@@ -25,6 +25,7 @@ from common import allocation, keys
 from common.bus import Bus, Inbox
 from common.config import Config
 from common.messages import ActuatorDrive, AllocatorState, ControlCommand, SampleBlock
+from common.watchdog import CommandWatchdog, WatchdogState
 
 log = logging.getLogger("meshguard.allocator")
 FloatArray = NDArray[np.float64]
@@ -47,20 +48,16 @@ class AllocatorNode:
         bus.subscribe(keys.SENSOR_ACCEL, self.clock)
         bus.declare_alive()
         self.last_drive = np.zeros((3, self.spr))
-        self.last_drive_rev = -1
-        self.plant_rev: int | None = None
-        self.last_commanded: int | None = None  # revolution the last valid command addressed
-        self.safe = False
+        self.watchdog = CommandWatchdog(cfg.allocator.watchdog_revs)
+        self.watch = WatchdogState()
         self.stale = 0
 
     # -- commands ------------------------------------------------------------------------
     def on_command(self, cmd: ControlCommand) -> None:
-        # before the sensor node has published, the controller's start-up handshake may
-        # re-address revolutions already driven: only then is that not stale
-        if cmd.apply_from_rev <= self.last_drive_rev and self.plant_rev is not None:
+        if self.watchdog.is_stale(self.watch, cmd.apply_from_rev):
             self.stale += 1
             self.commands.rejects.add("stale", f"command for rev {cmd.apply_from_rev} after a "
-                                               f"drive for rev {self.last_drive_rev}")
+                                               f"drive for rev {self.watch.last_drive_rev}")
             return
         if max(cmd.orders) >= self.spr // 2:
             self.commands.rejects.add("value", f"orders {cmd.orders} reach the Nyquist order")
@@ -77,10 +74,9 @@ class AllocatorNode:
         if clipped:
             log.warning("rev %d: drive clipped (peak demand %.1f N, limit %.1f N)",
                         cmd.apply_from_rev, info.peak_demand_n, a.max_force_n)
-        if self.safe:
+        if self.watch.safe:
             log.info("commands are back (rev %d): leaving the safe state", cmd.apply_from_rev)
-        self.safe = False
-        self.last_commanded = cmd.apply_from_rev
+        self.watch = self.watchdog.on_command(self.watch, cmd.apply_from_rev)
         self._publish(cmd.apply_from_rev, forces, cmd.seq, clipped=clipped, watchdog=False,
                       residual=float(np.abs(residual).max()))
 
@@ -88,7 +84,7 @@ class AllocatorNode:
                  watchdog: bool, residual: float = 0.0) -> None:
         self.drive_pub.send(ActuatorDrive, rev=rev, forces=forces, command_seq=command_seq,
                             watchdog=watchdog, clipped=clipped)
-        self.last_drive, self.last_drive_rev = forces, rev
+        self.last_drive = forces
         self.state_pub.send(AllocatorState, rev=rev, peak_force_n=float(np.abs(forces).max()),
                             max_residual=residual, clipped=clipped, watchdog=watchdog,
                             rejected=self.commands.rejects.total, stale=self.stale)
@@ -98,24 +94,17 @@ class AllocatorNode:
         self.spr = block.samples_per_rev
         self.fs = block.fs_hz
         self.angle_origin = block.angle_rad - 2 * np.pi * block.first_index / self.spr
-        rev = block.rev
-        if self.plant_rev is not None and rev <= self.plant_rev:
+        self.watch, action = self.watchdog.on_clock(self.watch, block.rev)
+        if action is None:
             return
-        self.plant_rev = rev
-        if self.last_commanded is None:
-            self.last_commanded = rev  # count from the first revolution we see
-        if rev - self.last_commanded < self.cfg.allocator.watchdog_revs:
-            return
-        nxt = max(rev + 1, self.last_drive_rev + 1)
-        if not self.safe:
-            log.warning("watchdog: no fresh command for %d revolutions (the last addressed "
-                        "rev %d); ramping the drive to zero over rev %d",
-                        rev - self.last_commanded, self.last_commanded, nxt)
-            self.safe = True
-            self._publish(nxt, allocation.ramp_to_zero(self.last_drive), -1, clipped=False,
-                          watchdog=True)
-        elif nxt == rev + 1:
-            self._publish(nxt, np.zeros((3, self.spr)), -1, clipped=False, watchdog=True)
+        if action.kind == "ramp":
+            log.warning("watchdog: no fresh command for ≥ %d sensor revolutions (the last "
+                        "addressed rev %s); ramping the drive to zero over rev %d",
+                        self.watchdog.timeout_revs, self.watch.last_commanded, action.rev)
+            forces = allocation.ramp_to_zero(self.last_drive)
+        else:
+            forces = np.zeros((3, self.spr))
+        self._publish(action.rev, forces, -1, clipped=False, watchdog=True)
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():

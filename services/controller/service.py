@@ -23,6 +23,7 @@ import logging
 import math
 import threading
 import time
+from typing import cast
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from common import keys, sensors
 from common.allocation import max_force_ratio
 from common.bus import Bus, Inbox, SampleInbox
 from common.config import Config
+from common.control_mode import ConfiguredMode, ControlModePolicy
 from common.messages import AllocatorState, ControlCommand, ControllerState
 from common.revolution import Revolution
 
@@ -46,23 +48,22 @@ class ControllerNode:
         c, g = cfg.controller, cfg.gear
         self.orders = c.orders
         self.spr = g.samples_per_rev
-        self.gain = sensors.torsional_gain(g.sensor_radius_m, g.pitch_radius_m,
-                                           g.pressure_angle_deg)
-        self.law = hc.HarmonicController(
+        law = hc.HarmonicController(
             orders=c.orders, step_size=c.step_size, leakage=c.leakage, delay_revs=c.delay_revs,
             identify=c.identify, min_excitation=IDENTIFY_MIN_EXCITATION if c.identify else 0.0)
+        self.policy = ControlModePolicy(
+            law=law, mode=cast(ConfiguredMode, c.mode), start_rev=c.control_start_rev,
+            fixed_command_n=np.array([g.alpha * g.load_n if o == g.teeth else 0.0
+                                      for o in c.orders], dtype=complex),
+            # the command amplitude whose actuator share reaches the force limit (eq. 3.12)
+            force_limit_n=cfg.allocator.max_force_n / max_force_ratio(
+                g.actuator_radius_m, g.pitch_radius_m, math.radians(g.pressure_angle_deg)),
+            divergence_revs=c.divergence_revs)
         model = hc.model_secondary_path(
             c.orders, mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
             k0_n_per_m=g.k0_n_per_m, shaft_hz=g.shaft_hz, fs=g.fs_hz, measurement="bandlimited")
-        self.g_initial = model * cmath.exp(1j * math.radians(c.path_phase_error_deg))
-        self.state = self.law.initial_state(self.g_initial)
-        self.detector: hc.DivergenceDetector | None = None  # armed when adaptation starts
-        self.watch = hc.DivergenceState()
-        self.fixed = np.array([g.alpha * g.load_n if o == g.teeth else 0.0 for o in c.orders],
-                              dtype=complex)
-        # the command amplitude whose actuator share reaches the force limit (eq. 3.12)
-        self.force_limit_n = cfg.allocator.max_force_n / max_force_ratio(
-            g.actuator_radius_m, g.pitch_radius_m, math.radians(g.pressure_angle_deg))
+        self.control = self.policy.initial_state(
+            model * cmath.exp(1j * math.radians(c.path_phase_error_deg)))
         self.inbox = SampleInbox("controller", self.spr)
         self.allocator = Inbox("controller-allocator", maxsize=256)
         self.cmd_pub = bus.publisher(keys.CONTROL_COMMAND, control=True)
@@ -71,68 +72,37 @@ class ControllerNode:
         bus.subscribe(keys.CONTROL_STATE, self.allocator)
         bus.declare_alive()
         self.late = 0
-        self.diverged = False
-        self.watchdog = False
-        self.restarts = 0
-
-    def mode_for(self, rev: int) -> str:
-        if self.diverged:
-            return "safe"
-        if rev < self.cfg.controller.control_start_rev:
-            return "off"
-        return self.cfg.controller.mode
-
-    def command_for(self, rev: int, coeffs: np.ndarray, cost: float) -> tuple[str, np.ndarray]:
-        """The new command C (complex, N) after revolution ``rev`` and the mode it came from."""
-        mode = self.mode_for(rev)
-        if mode == "adaptive":
-            if self.detector is None:
-                # divergence = cost rising while above twice what it was without control, so
-                # a converging loop's ringing never trips it
-                self.detector = hc.DivergenceDetector(
-                    rise_revs=self.cfg.controller.divergence_revs, cost_floor=2 * cost)
-                self.watch = self.detector.reset()
-            self.state = self.law.update(self.state, coeffs)
-            at_limit = float(np.sum(np.abs(self.state.command))) >= self.force_limit_n
-            self.watch = self.detector.update(self.watch, cost, at_limit=at_limit)
-            if self.watch.diverged:
-                log.error("rev %d: control diverged (%s); falling back to the safe state",
-                          rev, self.watch.reason)
-                self.diverged = True
-                self.state = self.law.safe(self.state)
-                return "safe", self.state.command
-            return mode, self.state.command
-        if mode == "fixed":
-            return mode, self.fixed
-        return mode, np.zeros(len(self.orders), dtype=complex)
 
     def on_allocator(self, s: AllocatorState) -> None:
-        """The allocator's watchdog zeroed the drive: what this controller thinks it applied
-        is no longer what the gear gets, so start adapting again from a zero command (keeping
-        the path estimate) rather than wind up against a drive that is not there."""
-        if s.watchdog and not self.watchdog and not self.diverged:
+        """The allocator's watchdog state (``ControlModePolicy.on_watchdog``)."""
+        before = self.control.restarts
+        self.control = self.policy.on_watchdog(self.control, s.watchdog)
+        if self.control.restarts > before:
             log.warning("rev %d: the allocator's watchdog zeroed the drive; restarting the "
                         "adaptation from zero", s.rev)
-            self.state = self.law.initial_state(self.state.g_hat)
-            self.restarts += 1
-        self.watchdog = s.watchdog
 
     def on_revolution(self, r: Revolution) -> None:
-        theta = r.angle_rad + 2 * np.pi * np.arange(self.spr) / self.spr
-        torsional, _, _ = sensors.fuse(sensors.sensor_trig(theta), r.samples,
-                                       self.cfg.sensors.gravity_m_per_s2)
-        error = torsional / self.gain  # mesh acceleration x'', m/s²
+        g = self.cfg.gear
+        error = sensors.mesh_acceleration(  # x'', m/s²
+            r.samples, start_angle_rad=r.angle_rad, sensor_radius_m=g.sensor_radius_m,
+            pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg,
+            gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2)
         coeffs = hc.revolution_coefficients(error, self.orders, spr=self.spr,
                                             theta_start=r.angle_rad)
         cost = hc.revolution_cost(error)
-        mode, command = self.command_for(r.rev, coeffs, cost)
+        was_diverged = self.control.diverged
+        self.control, mode, command = self.policy.update(self.control, rev=r.rev,
+                                                         error_coeffs=coeffs, cost=cost)
+        if self.control.diverged and not was_diverged:
+            log.error("rev %d: control diverged (%s); falling back to the safe state",
+                      r.rev, self.control.watch.reason)
         apply_from = r.rev + 1 + self.cfg.controller.delay_revs
         if self.inbox.backlog_samples() > self.cfg.controller.delay_revs * self.spr:
             # samples of revolution apply_from are already waiting: the command is late
             self.late += 1
         self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
                           w_n=command.real.copy(), v_n=-command.imag, mode=mode)
-        g_hat = self.state.g_hat
+        g_hat = self.control.law.g_hat
         key = [str(o) for o in self.orders]
         self.state_pub.send(
             ControllerState, rev=r.rev, mode=mode, cost=cost,
@@ -143,8 +113,8 @@ class ControllerNode:
             path_im=dict(zip(key, map(float, g_hat.imag), strict=True)),
             late=self.late, rejected=self.inbox.rejects.total,
             gaps=self.inbox.lost,
-            clipped=bool(self.watch.limited_revs > 0), watchdog=self.watchdog,
-            diverged=self.diverged)
+            clipped=bool(self.control.watch.limited_revs > 0),
+            watchdog=self.control.watchdog, diverged=self.control.diverged)
 
     def hello(self, stop: threading.Event) -> None:
         """Until the first sample block arrives, send zero commands for the first
@@ -174,7 +144,7 @@ class ControllerNode:
         log.info("controller stopped: %d commands, %d late, %d rejected %s, %d gaps, %d "
                  "restarts after the allocator's watchdog", self.cmd_pub.seq, self.late,
                  self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.inbox.lost,
-                 self.restarts)
+                 self.control.restarts)
 
 
 def run(cfg: Config, stop: threading.Event) -> int:

@@ -1,0 +1,149 @@
+"""The controller's mode selection and divergence arming (common/control_mode.py), on a
+synthetic per-order plant E = D + G·C_applied, without a bus."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import harmonic_control as hc
+from common.control_mode import ControlModePolicy, ControlModeState
+
+ORDERS = (16, 32)
+G = np.array([0.08 * np.exp(-0.4j), 0.05 * np.exp(0.9j)])  # error per N
+D = np.array([4.0 * np.exp(0.3j), 1.0 * np.exp(-1.0j)])  # disturbance, m/s²
+FIXED = np.array([100.0 + 0j, 0.0])
+
+
+def policy(**kw: object) -> ControlModePolicy:
+    options: dict[str, object] = {
+        "law": hc.HarmonicController(orders=ORDERS, step_size=0.5, delay_revs=1),
+        "mode": "adaptive", "start_rev": 0, "fixed_command_n": FIXED,
+        "force_limit_n": 1e4, "divergence_revs": 5}
+    options.update(kw)
+    return ControlModePolicy(**options)  # type: ignore[arg-type]
+
+
+def run(p: ControlModePolicy, state: ControlModeState, revs: range, path: np.ndarray = G,
+        disturbance: np.ndarray = D) -> tuple[ControlModeState, list[str], list[np.ndarray]]:
+    """Close the loop: each revolution's error is D + G·(the command in force)."""
+    modes, commands = [], []
+    for rev in revs:
+        e = disturbance + path * state.law.applied
+        state, mode, command = p.update(state, rev=rev, error_coeffs=e,
+                                        cost=float(np.sum(np.abs(e) ** 2)) / 2)
+        modes.append(mode)
+        commands.append(command)
+    return state, modes, commands
+
+
+def test_off_before_the_start_revolution_then_the_configured_mode() -> None:
+    p = policy(start_rev=3)
+    state, modes, commands = run(p, p.initial_state(G), range(6))
+    assert modes == ["off"] * 3 + ["adaptive"] * 3
+    assert all(not np.any(c) for c in commands[:3]) and np.any(commands[3])
+    assert state.detector is not None
+
+
+def test_fixed_and_off_modes_give_their_commands_and_never_adapt() -> None:
+    for mode, expected in (("fixed", FIXED), ("off", np.zeros(2))):
+        p = policy(mode=mode)
+        start = p.initial_state(G)
+        state, modes, commands = run(p, start, range(5))
+        assert modes == [mode] * 5
+        assert all(np.array_equal(c, expected) for c in commands)
+        assert state.law is start.law and state.detector is None
+
+
+def test_adaptive_mode_cancels_the_disturbance() -> None:
+    p = policy()
+    state, _, commands = run(p, p.initial_state(G), range(40))
+    assert np.allclose(commands[-1], -D / G, rtol=1e-4)
+    assert not state.diverged
+
+
+def test_the_detector_is_armed_on_the_first_adaptive_revolution_with_twice_its_cost() -> None:
+    """The cost floor is that of the loop without control: the one measured on the first
+    adaptive revolution (rev 4 here), not on an earlier, ``off`` one."""
+    p = policy(start_rev=4)
+    state, _, _ = run(p, p.initial_state(G), range(4), disturbance=0.1 * D)
+    assert state.detector is None
+    state, _, _ = run(p, state, range(4, 5))
+    assert state.detector is not None
+    assert state.detector.cost_floor == pytest.approx(2 * np.sum(np.abs(D) ** 2) / 2)
+    assert state.detector.rise_revs == 5
+    floor = state.detector.cost_floor
+    state, _, _ = run(p, state, range(5, 10))
+    assert state.detector.cost_floor == floor  # armed once
+
+
+def test_a_wrong_path_estimate_diverges_into_the_latched_safe_state() -> None:
+    """Ĝ 180° off: the loop runs away; after ``divergence_revs`` rising revolutions above
+    the floor it is safe (zero command, adaptation frozen), and stays so."""
+    p = policy(divergence_revs=3)
+    state, modes, commands = run(p, p.initial_state(-G), range(30))
+    trip = modes.index("safe")
+    assert 3 <= trip < 15 and state.diverged and state.watch.reason == "rising cost"
+    assert state.detector is not None and state.detector.rise_revs == 3
+    assert set(modes[trip:]) == {"safe"}
+    assert all(not np.any(c) for c in commands[trip:])
+    assert state.law.frozen
+    assert p.mode_for(state, 10**6) == "safe"
+
+
+def test_a_command_held_at_the_force_limit_diverges() -> None:
+    """The command amplitude, Σ over orders of |C|, at or above force_limit_n for limit_revs
+    revolutions (the cancelling command's |C| are 50 and 20 N: only their sum is beyond 60)."""
+    p = policy(force_limit_n=60.0)
+    state, _, _ = run(p, p.initial_state(G), range(40))
+    assert state.diverged and state.watch.reason == "force limit"
+    p = policy(force_limit_n=float(np.sum(np.abs(D / G))) * 1.01)
+    state, _, _ = run(p, p.initial_state(G), range(40))
+    assert not state.diverged and state.watch.limited_revs == 0
+
+
+def test_a_converging_loop_with_ringing_does_not_trip() -> None:
+    """A delayed, noisy loop: the cost wobbles, but below twice the uncontrolled cost."""
+    p = policy(law=hc.HarmonicController(orders=ORDERS, step_size=1.0, delay_revs=2),
+               divergence_revs=2)
+    rng = np.random.default_rng(4)
+    state = p.initial_state(G)
+    for rev in range(200):
+        e = D + G * state.law.applied + 0.05 * (rng.standard_normal(2)
+                                                + 1j * rng.standard_normal(2))
+        state, mode, _ = p.update(state, rev=rev, error_coeffs=e,
+                                  cost=float(np.sum(np.abs(e) ** 2)) / 2)
+        assert mode == "adaptive", rev
+
+
+def test_the_watchdog_restarts_the_adaptation_once_per_trip_keeping_the_path() -> None:
+    p = policy(law=hc.HarmonicController(orders=ORDERS, step_size=0.5, delay_revs=1,
+                                         identify=True))
+    state, _, _ = run(p, p.initial_state(G * 1.3), range(30))
+    g_hat = state.law.g_hat
+    assert np.any(state.law.command)
+    state = p.on_watchdog(state, True)
+    assert not np.any(state.law.command) and not np.any(state.law.applied)
+    assert np.array_equal(state.law.g_hat, g_hat) and state.restarts == 1
+    adapted, _, _ = run(p, state, range(30, 33))
+    assert p.on_watchdog(adapted, True).law is adapted.law  # still the same trip
+    assert p.on_watchdog(adapted, True).restarts == 1
+    back = p.on_watchdog(p.on_watchdog(adapted, False), True)  # a new trip
+    assert back.restarts == 2 and not np.any(back.law.command)
+
+
+def test_the_watchdog_does_not_restart_a_diverged_loop() -> None:
+    p = policy(divergence_revs=3)
+    state, _, _ = run(p, p.initial_state(-G), range(30))
+    after = p.on_watchdog(state, True)
+    assert after.diverged and after.restarts == 0 and after.law.frozen
+    assert after.watchdog
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"mode": "cruise"}, "mode"), ({"fixed_command_n": np.zeros(3)}, "fixed_command_n"),
+    ({"force_limit_n": -1.0}, "force_limit_n"), ({"cost_floor_ratio": float("nan")},
+                                                 "cost_floor_ratio")])
+def test_bad_parameters_are_refused(kw: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        policy(**kw)

@@ -1,0 +1,100 @@
+"""The allocator's command watchdog (common/watchdog.py), without a bus: when it trips, what
+it drives, when it rests, and which commands are stale."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.watchdog import CommandWatchdog, WatchdogAction, WatchdogState
+
+DOG = CommandWatchdog(timeout_revs=3)
+
+
+def run_clock(state: WatchdogState, revs: range | list[int]
+              ) -> tuple[WatchdogState, dict[int, WatchdogAction]]:
+    actions = {}
+    for rev in revs:
+        state, action = DOG.on_clock(state, rev)
+        if action is not None:
+            actions[rev] = action
+    return state, actions
+
+
+def test_trips_timeout_revs_after_the_last_command_then_drives_zero_every_revolution() -> None:
+    state = DOG.on_command(WatchdogState(), 10)  # a command drove rev 10 …
+    state, actions = run_clock(state, range(5, 17))  # … the sensor runs on without more
+    # rev 13 is 3 past 10: ramp over the next revolution not yet driven (14), zero after it
+    assert actions == {13: WatchdogAction(14, "ramp"), 14: WatchdogAction(15, "zero"),
+                       15: WatchdogAction(16, "zero"), 16: WatchdogAction(17, "zero")}
+    assert state.safe and state.last_drive_rev == 17
+
+
+def test_without_any_command_it_counts_from_the_first_revolution_seen() -> None:
+    _, actions = run_clock(WatchdogState(), range(100, 104))
+    assert actions == {103: WatchdogAction(104, "ramp")}
+
+
+def test_the_ramp_skips_a_revolution_already_driven() -> None:
+    """Commands address revolutions ahead of the clock (1 + delay): the ramp must not
+    overwrite a drive already sent; zero drives resume once the clock catches up."""
+    state = WatchdogState(plant_rev=0, last_commanded=5, last_drive_rev=9)
+    state, action = DOG.on_clock(state, 8)
+    assert action == WatchdogAction(10, "ramp")
+    state, action = DOG.on_clock(state, 9)  # rev 10 already driven (the ramp): nothing
+    assert action is None and state.last_drive_rev == 10
+    state, action = DOG.on_clock(state, 10)
+    assert action == WatchdogAction(11, "zero")
+
+
+def test_a_command_rests_it_and_a_quiet_clock_leaves_it_alone() -> None:
+    state, _ = run_clock(DOG.on_command(WatchdogState(), 0), range(0, 5))
+    assert state.safe
+    state = DOG.on_command(state, 6)
+    assert not state.safe
+    state, actions = run_clock(state, [5, 6, 7, 8])
+    assert actions == {}  # 8 − 6 < 3
+    state, actions = run_clock(state, [9])
+    assert actions == {9: WatchdogAction(10, "ramp")}
+
+
+def test_old_and_repeated_clock_revolutions_are_ignored() -> None:
+    state, _ = run_clock(DOG.on_command(WatchdogState(), 10), [11, 12])
+    again, actions = run_clock(state, [12, 11, 3, 12])
+    assert actions == {} and again == state
+
+
+def test_stale_commands_only_once_the_sensor_node_runs() -> None:
+    start = DOG.on_command(WatchdogState(), 1)  # the start-up handshake drove revs 0–1
+    assert not DOG.is_stale(start, 0) and not DOG.is_stale(start, 1)
+    running, _ = DOG.on_clock(start, 0)
+    assert DOG.is_stale(running, 1) and DOG.is_stale(running, 0)
+    assert not DOG.is_stale(running, 2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 40)), max_size=60))
+def test_no_drive_for_a_revolution_twice_and_never_without_timeout(
+        events: list[tuple[bool, int]]) -> None:
+    """Any interleaving of commands and clock ticks: the watchdog never publishes for a
+    revolution already driven, and never acts while a command is fresh."""
+    state = WatchdogState()
+    for is_command, rev in events:
+        if is_command:
+            if not DOG.is_stale(state, rev):
+                state = DOG.on_command(state, rev)
+            continue
+        before = state
+        state, action = DOG.on_clock(state, rev)
+        if action is not None:
+            assert action.rev > before.last_drive_rev and action.rev > rev
+            assert state.last_commanded is not None
+            assert rev - state.last_commanded >= DOG.timeout_revs
+            assert state.safe
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5])
+def test_timeout_must_be_a_positive_int(bad: object) -> None:
+    with pytest.raises(ValueError, match="timeout_revs"):
+        CommandWatchdog(bad)  # type: ignore[arg-type]
