@@ -23,6 +23,7 @@ from common.config import Config, override
 from common.gear_plant import GearPlant
 from common.messages import Metrics, TfdFrame
 from common.monitoring import analyse_revolution, image_db
+from services.monitor.service import analysis_options
 
 
 def median_s(fn: Callable[[], object], repeats: int) -> float:
@@ -38,6 +39,7 @@ def main() -> None:
     cfg = override(Config(), plant={"scenario": "cracked"},
                    sensors={"noise_rms_m_per_s2": 0.07})
     g = cfg.gear
+    opts = analysis_options(cfg)
     plant = GearPlant(cfg)
     blocks = [plant.step() for _ in range(4 * g.samples_per_rev // cfg.plant.block_samples)]
     readings = np.concatenate([b.sensors for b in blocks], axis=1)[:, -g.samples_per_rev:]
@@ -52,7 +54,7 @@ def main() -> None:
         return tors / gain  # type: ignore[no-any-return]
 
     error = fuse()
-    analysis = analyse_revolution(error, cfg)
+    analysis = analyse_revolution(error, **opts)
 
     def indicators() -> object:
         return gear_metrics.condition_indicators(np.mean(history, axis=0), teeth=g.teeth,
@@ -69,22 +71,22 @@ def main() -> None:
                      image=image_db(tfr, n_orders=64).astype(np.float32)).encode()
 
     def plain() -> None:
-        analyse_revolution(fuse(), cfg, images=False)
+        analyse_revolution(fuse(), **opts, images=False)
         indicators()
         Metrics(rig="rig1", seq=0, rev=1, values={k: float(v) for k, v in values.items()
                                                   if np.isfinite(v)}).encode()
 
     def imaged() -> None:
-        analyse_revolution(fuse(), cfg)
+        analyse_revolution(fuse(), **opts)
         indicators()
         encode()
 
     every = cfg.monitor.tfd_every_revs
     rows = [("sensor fusion", median_s(fuse, 300)),
             ("analysis without images (location only)", median_s(
-                lambda: analyse_revolution(error, cfg, images=False), 300)),
+                lambda: analyse_revolution(error, **opts, images=False), 300)),
             ("analysis with the 4 TFD images", median_s(lambda: analyse_revolution(
-                error, cfg), 300)),
+                error, **opts), 300)),
             ("condition indicators (TSA of 4 revs)", median_s(indicators, 300)),
             ("encode metrics + 4 TFD frames", median_s(encode, 300)),
             ("revolution without images", median_s(plain, 300)),

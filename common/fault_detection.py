@@ -27,11 +27,14 @@ import functools
 import json
 import math
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+Change = Literal["raise", "clear"]  # an alert's transition
+MAD_TO_STD = 1.4826  # 1/Φ⁻¹(3/4): the MAD of Gaussian scatter is 0.6745 standard deviations
 
 
 @functools.lru_cache(maxsize=16)
@@ -55,9 +58,12 @@ def ringing_decay(damping_ratio: float, natural_rad_per_s: float, step_s: float)
 def step_ringing_rms(step_n: float, *, mass_kg: float, damping_ratio: float,
                      natural_rad_per_s: float, revolution_s: float) -> float:
     """Rms over one revolution (m/s²) of the mesh ringing that a force step ``step_n`` (N)
-    starts: ``x'' = (ΔF/m)·e^{−ζω_n t} cos ω_d t``, whose mean square over T is
-    ``(ΔF/m)² / (4ζω_n T)``."""
-    return step_n / mass_kg / math.sqrt(4.0 * damping_ratio * natural_rad_per_s * revolution_s)
+    starts: ``x'' = (ΔF/m)·e^{−ζω_n t} cos ω_d t``, whose mean square over T is about
+    ``(ΔF/m)² (1 − e^{−2ζω_n T}) / (4ζω_n T)`` (cos² averaged to ½): ``(ΔF/m)² / (4ζω_n T)``
+    for a well-damped revolution, ``(ΔF/m)² / 2`` undamped."""
+    decay = 2.0 * damping_ratio * natural_rad_per_s * revolution_s
+    share = 0.5 if decay == 0 else -math.expm1(-decay) / (2.0 * decay)
+    return step_n / mass_kg * math.sqrt(share)
 
 
 def ringing_compensated(power: FloatArray, decay: float) -> FloatArray:
@@ -99,41 +105,47 @@ def tooth_index(angle_deg: float, teeth: int) -> int:
 
 @dataclass(frozen=True)
 class Baseline:
-    """Typical residual rms (m/s²) of the healthy gear and its spread: median and
-    1.4826·MAD (the standard deviation, for Gaussian scatter) over the learning revolutions,
-    robust to the odd start-up or control transient among them."""
+    """Typical residual rms of the healthy gear and its spread over the learning revolutions:
+    their median and 1.4826·MAD (the median absolute deviation scaled to be the standard
+    deviation for Gaussian scatter), robust to the odd start-up or control transient among
+    them."""
 
-    mean: float
-    std: float
+    median_m_per_s2: float
+    scaled_mad_m_per_s2: float
     revs: int
 
     def to_json(self) -> str:
-        return json.dumps({"residual_rms_m_per_s2": self.mean, "spread_m_per_s2": self.std,
+        return json.dumps({"median_m_per_s2": self.median_m_per_s2,
+                           "scaled_mad_m_per_s2": self.scaled_mad_m_per_s2,
                            "revs": self.revs})
 
     @staticmethod
     def from_json(text: str) -> Baseline:
-        """Parse :meth:`to_json`'s output; ValueError naming what is wrong."""
+        """Parse :meth:`to_json`'s output (or the older ``residual_rms_m_per_s2`` /
+        ``spread_m_per_s2`` keys); ValueError naming what is wrong."""
         try:
             data = json.loads(text)
-            baseline = Baseline(float(data["residual_rms_m_per_s2"]),
-                                float(data["spread_m_per_s2"]), int(data["revs"]))
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"not a baseline (residual_rms_m_per_s2, spread_m_per_s2, "
+            median = data.get("median_m_per_s2", data.get("residual_rms_m_per_s2"))
+            scale = data.get("scaled_mad_m_per_s2", data.get("spread_m_per_s2"))
+            baseline = Baseline(float(median), float(scale), int(data["revs"]))
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"not a baseline (median_m_per_s2, scaled_mad_m_per_s2, "
                              f"revs): {exc}") from None
-        if not (math.isfinite(baseline.mean) and math.isfinite(baseline.std)
-                and baseline.mean >= 0 and baseline.std >= 0 and baseline.revs >= 1):
+        if not (math.isfinite(baseline.median_m_per_s2)
+                and math.isfinite(baseline.scaled_mad_m_per_s2)
+                and baseline.median_m_per_s2 >= 0 and baseline.scaled_mad_m_per_s2 >= 0
+                and baseline.revs >= 1):
             raise ValueError(f"baseline values out of range: {baseline}")
         return baseline
 
     def exceeds(self, value: float, *, sigma: float, factor: float, floor: float,
                 known_rms: float = 0.0) -> bool:
-        """Evidence: above ``expected + sigma·std``, above ``factor·expected`` and above
-        ``floor``, where ``expected`` adds a known vibration (rms, e.g. a control transient's
-        ringing) in quadrature to the baseline."""
-        expected = math.hypot(self.mean, known_rms)
-        return (value > expected + sigma * self.std and value > factor * expected
-                and value > floor)
+        """Evidence: above ``expected + sigma·scaled_mad``, above ``factor·expected`` and
+        above ``floor``, where ``expected`` adds a known vibration (rms, e.g. a control
+        transient's ringing) in quadrature to the median."""
+        expected = math.hypot(self.median_m_per_s2, known_rms)
+        return (value > expected + sigma * self.scaled_mad_m_per_s2
+                and value > factor * expected and value > floor)
 
 
 @dataclass(frozen=True)
@@ -152,7 +164,7 @@ class BaselineLearner:
     def baseline(self) -> Baseline:
         v = np.asarray(self.values)
         median = float(np.median(v))
-        return Baseline(median, 1.4826 * float(np.median(np.abs(v - median))), v.size)
+        return Baseline(median, MAD_TO_STD * float(np.median(np.abs(v - median))), v.size)
 
 
 @dataclass(frozen=True)
@@ -163,7 +175,7 @@ class Hysteresis:
     active: bool = False
     quiet: int = 0
 
-    def update(self, evidence: bool) -> tuple[Hysteresis, str | None]:
+    def update(self, evidence: bool) -> tuple[Hysteresis, Change | None]:
         """New state and the transition: ``"raise"``, ``"clear"`` or None."""
         if evidence:
             return replace(self, active=True, quiet=0), (None if self.active else "raise")

@@ -18,24 +18,26 @@ frequency.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import fault_detection as fd
 from . import tfd
-from .config import Config
 
 FloatArray = NDArray[np.float64]
-Kernel = str
+Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
 
 
 @dataclass(frozen=True)
 class RevolutionAnalysis:
     residual_rms: float  # m/s²
     location: fd.Location
-    signal_pbr: float  # the whole signal's local power at the fault over its median
+    signal_pbr: float | None  # the whole signal's local power at the fault over its
+    # median (None when that median is zero: a silent signal)
     swt_location: fd.Location | None  # from the residual's SWT, computed with the images
     images: dict[tuple[str, str], FloatArray]  # (kernel, signal) → (n_orders, n_angles)
     orders: FloatArray  # (n_orders,) shaft order of each image row
@@ -70,47 +72,76 @@ def _last_revolution_tfd(kernel: Kernel, z: NDArray[np.complex128], spr: int, *,
     return tfr[:, keep], f
 
 
-def analyse_revolution(window: FloatArray, cfg: Config, *, images: bool = True
-                       ) -> RevolutionAnalysis:
+def analyse_revolution(window: FloatArray, *, samples_per_rev: int, teeth: int, fs_hz: float,
+                       natural_rad_per_s: float, damping_ratio: float, hop_samples: int,
+                       kernel: Kernel = "pwvd", images: bool = True) -> RevolutionAnalysis:
     """Residual rms, fault location and (with ``images``) the four TFD images of the latest
-    revolution of mesh acceleration, from a window of whole revolutions ending with it
-    (``monitor.window_samples``, one revolution by default). The residual rms and the
-    located power are over the whole window — folded onto one revolution, which averages the
-    noise like a time-synchronous average; the images are of the last revolution. Without
-    ``images`` no TFD is computed at all, and neither is the SWT cross-check of the location
-    (``swt_location`` is None): the located angle comes from the local power alone."""
-    g, mon = cfg.gear, cfg.monitor
-    spr = g.samples_per_rev
+    revolution of mesh acceleration.
+
+    Parameters
+    ----------
+    window : ndarray, shape (revs · samples_per_rev,)
+        Mesh acceleration (m/s²) over whole revolutions ending with the latest, each starting
+        at shaft angle 0. The residual rms and the located power are over the whole window —
+        folded onto one revolution, which averages the noise like a time-synchronous
+        average; the images are of the last revolution.
+    samples_per_rev, teeth : int
+        Samples per revolution; teeth of the gear (mesh order).
+    fs_hz : float
+        Sampling rate, Hz.
+    natural_rad_per_s, damping_ratio : float
+        The mesh's ω_n = √(k0/m) (rad/s) and ζ: the decay of a fault's ringing that the
+        location undoes, and the band of the SWT cross-check.
+    hop_samples : int
+        TFD column step (the whole signal's images at twice that).
+    kernel : {"wvd", "pwvd", "spwvd", "choi_williams"}
+        The TFD of the images beside the SWT.
+    images : bool
+        Without it no TFD is computed at all, and neither is the SWT cross-check of the
+        location (``swt_location`` is None): the located angle comes from the local power
+        alone.
+    """
+    spr = samples_per_rev
+    if window.ndim != 1 or window.size == 0 or window.size % spr:
+        raise ValueError(f"Parameter window has shape {window.shape}, not whole revolutions "
+                         f"of {samples_per_rev=}!")
     revs = window.size // spr
     spectrum = np.fft.rfft(window)
     whole = periodic_analytic(spectrum, window.size)
     residual = periodic_analytic(
-        spectrum * fd.residual_mask(spectrum.size, teeth=g.teeth, revs=revs), window.size)
-    hop = mon.hop_samples
-    wn = math.sqrt(g.k0_n_per_m / g.mass_kg)
+        spectrum * fd.residual_mask(spectrum.size, teeth=teeth, revs=revs), window.size)
+    hop = hop_samples
     # the pseudo-WVD's time marginal is the local power |z[n]|², at every sample
     power = (residual.real**2 + residual.imag**2).reshape(revs, spr).mean(axis=0)
-    decay = fd.ringing_decay(g.damping_ratio, wn, 1.0 / g.fs_hz)
+    decay = fd.ringing_decay(damping_ratio, natural_rad_per_s, 1.0 / fs_hz)
     location = fd.locate(fd.ringing_compensated(power, decay), 360.0 * np.arange(spr) / spr)
     orders = np.arange(spr // 2, dtype=np.float64)  # the TFD rows: one per shaft order
     tfrs: dict[tuple[str, str], FloatArray] = {}
     swt_location = None
     if images:
         # the residual at full hop (it carries the fault), the whole signal at half the rate
-        for kernel in (mon.kernel, "swt"):
-            tfrs[kernel, "residual"], _ = _last_revolution_tfd(kernel, residual, spr,
-                                                               hop=hop, fs=g.fs_hz)
-            tfrs[kernel, "torsional"], _ = _last_revolution_tfd(kernel, whole, spr,
-                                                                hop=2 * hop, fs=g.fs_hz)
-        band = np.abs(orders - wn / (2 * np.pi * g.shaft_hz)) < 30  # around the natural freq.
+        for k in (kernel, "swt"):
+            tfrs[k, "residual"], _ = _last_revolution_tfd(k, residual, spr, hop=hop, fs=fs_hz)
+            tfrs[k, "torsional"], _ = _last_revolution_tfd(k, whole, spr, hop=2 * hop,
+                                                           fs=fs_hz)
+        shaft_hz = fs_hz / spr
+        band = np.abs(orders - natural_rad_per_s / (2 * np.pi * shaft_hz)) < 30  # around ω_n
         swt_power = tfrs["swt", "residual"][band].sum(axis=0)
         swt_location = fd.locate(fd.ringing_compensated(swt_power, decay ** (2 * hop)),
                                  360.0 * np.arange(0, spr, hop) / spr)
     whole_power = (whole.real**2 + whole.imag**2).reshape(revs, spr).mean(axis=0)
+    background = float(np.median(whole_power))
+    signal_pbr = float(whole_power[location.peak_index]) / background if background > 0 \
+        else None
     return RevolutionAnalysis(
         residual_rms=float(np.sqrt(np.mean(residual.real**2))), location=location,
-        signal_pbr=float(whole_power[location.peak_index] / np.median(whole_power)),
-        swt_location=swt_location, images=tfrs, orders=orders)
+        signal_pbr=signal_pbr, swt_location=swt_location, images=tfrs, orders=orders)
+
+
+def defined_values(values: Mapping[str, float | None]) -> dict[str, float]:
+    """The values that are defined: None (not computed) and NaN or infinite ones (a ratio
+    over a silent signal) are left out, so that a metric is either meaningful or absent."""
+    return {k: float(v) for k, v in values.items() if v is not None and math.isfinite(v)}
 
 
 def image_db(tfr: FloatArray, *, n_orders: int, floor_db: float = -60.0) -> FloatArray:

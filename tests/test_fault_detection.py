@@ -10,11 +10,16 @@ import pytest
 from common import fault_detection as fd
 from common.config import Config, ConfigError, override
 from common.messages import Alert
-from common.monitoring import analyse_revolution
+from common.monitoring import RevolutionAnalysis, analyse_revolution
 from common.simulation import simulate
+from services.monitor.service import analysis_options
 from services.monitor.store import AlertStore
 
 CRACKED = override(Config(), plant={"scenario": "cracked"})
+
+
+def analyse(window: np.ndarray, cfg: Config) -> RevolutionAnalysis:
+    return analyse_revolution(window, **analysis_options(cfg))
 
 
 @pytest.mark.parametrize("ideal_control", [False, True])
@@ -24,7 +29,7 @@ def test_a_cracked_tooth_is_located_at_190_degrees(profile: str, ideal_control: 
     with or without the secondary force."""
     cfg = override(CRACKED, stiffness={"crack_profile": profile})
     accel = simulate(cfg, 3, ideal_control=ideal_control).accel[-512:]
-    a = analyse_revolution(accel, cfg)
+    a = analyse(accel, cfg)
     assert a.location.angle_deg == pytest.approx(190.0, abs=5.0)
     if profile == "step":
         start, end = a.location.span_deg
@@ -35,7 +40,7 @@ def test_a_cracked_tooth_is_located_at_190_degrees(profile: str, ideal_control: 
 def test_both_tfd_images_show_the_fault_angle() -> None:
     """Figs 6.2c–d: the residual's pseudo-WVD and SWT peak in angle at the crack (the SWT's
     energy trails it by the ringing)."""
-    a = analyse_revolution(simulate(CRACKED, 3).accel[-512:], CRACKED)
+    a = analyse(simulate(CRACKED, 3).accel[-512:], CRACKED)
     for kernel in ("pwvd", "swt"):
         image = a.images[kernel, "residual"]
         angles = 360.0 * np.arange(image.shape[1]) / image.shape[1]
@@ -48,14 +53,14 @@ def test_control_raises_the_faults_contrast(profile: str, gain: float) -> None:
     """With the mesh harmonics cancelled, the fault stands out of the whole signal (the
     report's SNR claim): more so for the gentler smooth crack, whose ringing is weaker."""
     cfg = override(CRACKED, stiffness={"crack_profile": profile})
-    off = analyse_revolution(simulate(cfg, 3).accel[-512:], cfg)
-    on = analyse_revolution(simulate(cfg, 3, ideal_control=True).accel[-512:], cfg)
+    off = analyse(simulate(cfg, 3).accel[-512:], cfg)
+    on = analyse(simulate(cfg, 3, ideal_control=True).accel[-512:], cfg)
     print(f"{profile}: peak-to-background {off.signal_pbr:.0f} → {on.signal_pbr:.0f}")
     assert on.signal_pbr > gain * off.signal_pbr
 
 
 def test_healthy_residual_has_no_fault_signature() -> None:
-    a = analyse_revolution(simulate(Config(), 3).accel[-512:], Config())
+    a = analyse(simulate(Config(), 3).accel[-512:], Config())
     assert a.residual_rms < 1e-6
 
 
@@ -72,8 +77,8 @@ def test_baseline_is_robust_to_a_transient() -> None:
     for value in [1.0, 1.1, 0.9, 1.0, 50.0, 1.05, 0.95]:
         learner = learner.add(value)
     base = learner.baseline()
-    assert base.mean == pytest.approx(1.0)
-    assert base.std < 0.2
+    assert base.median_m_per_s2 == pytest.approx(1.0)
+    assert base.scaled_mad_m_per_s2 < 0.2
     assert not base.exceeds(1.2, sigma=6, factor=1.5, floor=0.0)
     assert base.exceeds(3.0, sigma=6, factor=1.5, floor=0.0)
     assert not base.exceeds(3.0, sigma=6, factor=1.5, floor=5.0)
@@ -119,8 +124,8 @@ def test_a_window_of_several_revolutions_averages_the_noise() -> None:
                    sensors={"noise_rms_m_per_s2": 0.0})
     accel = simulate(cfg, 6).accel
     noisy = accel + 0.02 * np.random.default_rng(3).standard_normal(accel.size)
-    one = analyse_revolution(noisy[-512:], cfg)
-    four = analyse_revolution(noisy[-4 * 512:], override(cfg, monitor={"window_samples": 2048}))
+    one = analyse(noisy[-512:], cfg)
+    four = analyse(noisy[-4 * 512:], override(cfg, monitor={"window_samples": 2048}))
     assert four.location.angle_deg == pytest.approx(190.0, abs=5.0)
     assert four.location.peak_to_background > one.location.peak_to_background
     for key, image in four.images.items():

@@ -26,13 +26,16 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from common import fault_detection as fd
 from common import gear_metrics, keys, sensors
+from common.alert_flags import AlertFlags
 from common.bus import Bus, Inbox, QueryInbox, SampleInbox
 from common.config import Config, ConfigError
 from common.messages import (
@@ -43,24 +46,42 @@ from common.messages import (
     Metrics,
     TfdFrame,
 )
-from common.monitoring import RevolutionAnalysis, analyse_revolution, image_db
+from common.monitoring import (
+    RevolutionAnalysis,
+    analyse_revolution,
+    defined_values,
+    image_db,
+)
 from common.revolution import Revolution
+from common.tooth_fault_policy import (
+    CommandHistory,
+    ToothFaultPolicy,
+    ToothVerdict,
+)
 
 from .store import AlertStore
 
 log = logging.getLogger("meshguard.monitor")
 TSA_REVS = 4  # revolutions averaged for the condition indicators
-EVIDENCE_SIGMA = 6.0  # residual rms above baseline mean + this many standard deviations …
-EVIDENCE_FACTOR = 1.5  # … and above this multiple of the baseline mean
-ALARM_FACTOR = 3.0  # residual rms ratio from which a tooth fault is an alarm, not a warning
-LEARN_RINGING_SHARE = 1.0  # revolutions whose command-step ringing exceeds this share of
-# their own residual rms (or of the floor) are not learned from …
-SKIP_RINGING_SHARE = 3.0  # … and beyond this share of the baseline (or floor) not judged at
-# all (it would hide a fault)
-BASELINE_SKIP_REVS = 1  # start-up ringing of the plant (it decays e^-19 per revolution)
-CLEAR_REVS = 5  # quiet revolutions before an alert clears
-COMMAND_MEMORY_REVS = 256  # controller commands kept: the monitor may lag the loop
 IMAGE_ORDERS = 64  # rows of a published TFD image
+
+
+def analysis_options(cfg: Config) -> dict[str, Any]:
+    """The keyword arguments of ``monitoring.analyse_revolution`` for ``cfg``."""
+    g, mon = cfg.gear, cfg.monitor
+    return {"samples_per_rev": g.samples_per_rev, "teeth": g.teeth, "fs_hz": g.fs_hz,
+            "natural_rad_per_s": math.sqrt(g.k0_n_per_m / g.mass_kg),
+            "damping_ratio": g.damping_ratio, "hop_samples": mon.hop_samples,
+            "kernel": mon.kernel}
+
+
+def tooth_fault_policy(cfg: Config) -> ToothFaultPolicy:
+    """The tooth-fault policy for ``cfg`` (thresholds at their defaults)."""
+    g = cfg.gear
+    return ToothFaultPolicy(
+        floor_m_per_s2=cfg.monitor.fault_floor_m_per_s2, baseline_revs=cfg.monitor.baseline_revs,
+        mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
+        natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz)
 
 
 class MonitorNode:
@@ -69,8 +90,6 @@ class MonitorNode:
         g = cfg.gear
         self.rig = cfg.rig
         self.spr = g.samples_per_rev
-        self.gain = sensors.torsional_gain(g.sensor_radius_m, g.pitch_radius_m,
-                                           g.pressure_angle_deg)
         self.samples = SampleInbox("monitor", self.spr, maxsize=16384)
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
@@ -84,33 +103,29 @@ class MonitorNode:
         self.store = AlertStore(Path(cfg.monitor.data_dir) / "alerts.sqlite")
         self.baseline_file = Path(cfg.monitor.baseline_file) if cfg.monitor.baseline_file \
             else None
-        self.baseline = self.store.load_baseline(self.rig)
+        baseline = self.store.load_baseline(self.rig)
         if self.baseline_file is not None and self.baseline_file.exists():
             try:
-                self.baseline = fd.Baseline.from_json(self.baseline_file.read_text())
+                baseline = fd.Baseline.from_json(self.baseline_file.read_text())
             except (OSError, ValueError) as exc:
                 raise ConfigError(f"monitor.baseline_file = {str(self.baseline_file)!r}: "
                                   f"{exc}") from None
-        self.learner = fd.BaselineLearner()
-        self.hysteresis: dict[str, fd.Hysteresis] = {}
-        for kind in self.store.active_kinds(self.rig):
-            self.hysteresis[kind] = fd.Hysteresis(CLEAR_REVS, active=True)
+        self.policy = tooth_fault_policy(cfg)
+        active = set(self.store.active_kinds(self.rig))
+        self.tooth = self.policy.initial_state(baseline, active="tooth_fault" in active)
+        self.flags = AlertFlags.restored(active - {"tooth_fault"},
+                                         clear_revs=self.policy.clear_revs)
+        self.analysis = analysis_options(cfg)
         self.history: collections.deque[np.ndarray] = collections.deque(
             maxlen=max(TSA_REVS, cfg.monitor.window_samples // self.spr))
         self.indicator_state: gear_metrics.IndicatorState | None = None
-        self.commands: dict[int, np.ndarray] = {}  # controller state rev → |command| per order
-        self.transients = 0
-        self.gaps_seen = 0
-        if self.baseline is not None:
-            log.info("baseline loaded: residual rms %.4g ± %.2g m/s² over %d revolutions",
-                     self.baseline.mean, self.baseline.std, self.baseline.revs)
+        self.commands = CommandHistory(cfg.controller.delay_revs)
+        if baseline is not None:
+            log.info("baseline loaded: residual rms %.4g m/s² (scaled MAD %.2g) over %d "
+                     "revolutions", baseline.median_m_per_s2, baseline.scaled_mad_m_per_s2,
+                     baseline.revs)
 
     # -- alerts -----------------------------------------------------------------------------
-    def _transition(self, kind: str, evidence: bool) -> str | None:
-        state = self.hysteresis.get(kind, fd.Hysteresis(CLEAR_REVS))
-        self.hysteresis[kind], change = state.update(evidence)
-        return change
-
     def _alert(self, kind: str, severity: str, rev: int, message: str,
                evidence: dict[str, float], *, cleared: bool = False,
                location: fd.Location | None = None) -> None:
@@ -129,7 +144,11 @@ class MonitorNode:
 
     def _flag(self, kind: str, evidence: bool, rev: int, severity: str, raise_text: str,
               clear_text: str, values: dict[str, float]) -> None:
-        change = self._transition(kind, evidence)
+        self.flags, change = self.flags.update(kind, evidence)
+        self._raise_or_clear(kind, change, rev, severity, raise_text, clear_text, values)
+
+    def _raise_or_clear(self, kind: str, change: str | None, rev: int, severity: str,
+                        raise_text: str, clear_text: str, values: dict[str, float]) -> None:
         if change is not None:
             self._alert(kind, severity, rev, raise_text if change == "raise" else clear_text,
                         values, cleared=change == "clear")
@@ -137,10 +156,8 @@ class MonitorNode:
     # -- control/state ----------------------------------------------------------------------
     def on_controller(self, s: ControllerState) -> None:
         orders = sorted(s.command_w, key=int)
-        self.commands[s.rev] = np.array([complex(s.command_w[o], -s.command_v[o])
-                                         for o in orders])
-        for old in [r for r in self.commands if r < s.rev - COMMAND_MEMORY_REVS]:
-            del self.commands[old]
+        self.commands = self.commands.add(s.rev, [complex(s.command_w[o], -s.command_v[o])
+                                                  for o in orders])
         self._flag("control_diverged", s.diverged, s.rev, "alarm",
                    "The vibration controller diverged and switched itself off (safe state); "
                    "check the actuators and the secondary-path estimate.",
@@ -159,116 +176,78 @@ class MonitorNode:
                    {"peak_force_n": s.peak_force_n})
 
     # -- revolutions ------------------------------------------------------------------------
-    def effort(self, rev: int) -> float:
-        """The controller's command magnitude (N, rms over orders) computed after ``rev``."""
-        c = self.commands.get(rev)
-        return 0.0 if c is None else float(np.sqrt(np.sum(np.abs(c) ** 2)))
-
-    def healthy_ratio(self, baseline: fd.Baseline, residual_rms: float) -> float:
-        """Residual rms over the healthy level: the baseline, but never below the floor (a
-        noise-free simulation's baseline is round-off)."""
-        return residual_rms / max(baseline.mean, self.cfg.monitor.fault_floor_m_per_s2)
-
-    def step_ringing(self, rev: int) -> float:
-        """Rms (m/s²) of the ringing that the step between the commands applied in ``rev − 1``
-        and ``rev`` starts (``fault_detection.step_ringing_rms``, an upper bound)."""
-        d = self.cfg.controller.delay_revs
-        now, before = self.commands.get(rev - 1 - d), self.commands.get(rev - 2 - d)
-        if now is None or before is None:
-            return 0.0
-        g = self.cfg.gear
-        return fd.step_ringing_rms(
-            float(np.sum(np.abs(now - before))), mass_kg=g.mass_kg,
-            damping_ratio=g.damping_ratio, natural_rad_per_s=np.sqrt(g.k0_n_per_m / g.mass_kg),
-            revolution_s=1.0 / g.shaft_hz)
-
     def on_revolution(self, r: Revolution) -> None:
-        theta = r.angle_rad + 2 * np.pi * np.arange(self.spr) / self.spr
-        torsional, _, _ = sensors.fuse(sensors.sensor_trig(theta), r.samples,
-                                       self.cfg.sensors.gravity_m_per_s2)
-        error = torsional / self.gain
-        self.history.append(error)
+        g = self.cfg.gear
+        self.history.append(sensors.mesh_acceleration(
+            r.samples, start_angle_rad=r.angle_rad, sensor_radius_m=g.sensor_radius_m,
+            pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg,
+            gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2))
         window_revs = self.cfg.monitor.window_samples // self.spr
         if len(self.history) < window_revs:
             return  # the first analysis window is not full yet
         images = r.rev % self.cfg.monitor.tfd_every_revs == 0
         window = np.concatenate(list(self.history)[-window_revs:])
-        analysis = analyse_revolution(window, self.cfg, images=images)
-        ringing = self.step_ringing(r.rev)
-        reference = max(self.baseline.mean if self.baseline else 0.0,
-                        self.cfg.monitor.fault_floor_m_per_s2)
-        transient = ringing > SKIP_RINGING_SHARE * reference
-        self.transients += transient
-        if (self.baseline is None and r.rev >= BASELINE_SKIP_REVS
-                and ringing <= LEARN_RINGING_SHARE * max(analysis.residual_rms,
-                                                         self.cfg.monitor.fault_floor_m_per_s2)):
-            self.learner = self.learner.add(analysis.residual_rms)
-            if self.learner.n >= self.cfg.monitor.baseline_revs:
-                self.baseline = self.learner.baseline()
-                self.store.save_baseline(self.rig, self.baseline)
-                if self.baseline_file is not None:
-                    self.baseline_file.write_text(self.baseline.to_json() + "\n")
-                log.info("baseline learned over revs up to %d: residual rms %.4g ± %.2g m/s²",
-                         r.rev, self.baseline.mean, self.baseline.std)
-        self._judge_tooth(r.rev, analysis, ringing, transient, window)
-        gaps = self.samples.lost
-        self._flag("sensor_gap", gaps > self.gaps_seen, r.rev, "warning",
-                   f"Sensor samples were lost ({gaps - self.gaps_seen} revolution(s) or blocks)"
-                   "; monitoring and control skip incomplete revolutions.",
-                   "The sensor stream is complete again.", {"gaps": float(gaps)})
-        self.gaps_seen = gaps
-        self._publish_metrics(r.rev, analysis, transient)
+        analysis = analyse_revolution(window, images=images, **self.analysis)
+        self.tooth, verdict = self.policy.update(
+            self.tooth, rev=r.rev, residual_rms_m_per_s2=analysis.residual_rms,
+            command_step_n=self.commands.step_n(r.rev))
+        learned = verdict.learned
+        if learned is not None:
+            self.store.save_baseline(self.rig, learned)
+            if self.baseline_file is not None:
+                self.baseline_file.write_text(learned.to_json() + "\n")
+            log.info("baseline learned over revs up to %d: residual rms %.4g m/s² (scaled MAD "
+                     "%.2g)", r.rev, learned.median_m_per_s2, learned.scaled_mad_m_per_s2)
+        if verdict.change is not None:
+            self._tooth_alert(r.rev, verdict, analysis, window)
+        self.flags, change, lost = self.flags.update_count("sensor_gap", self.samples.lost)
+        self._raise_or_clear("sensor_gap", change, r.rev, "warning",
+                             f"Sensor samples were lost ({lost} revolution(s) or blocks); "
+                             "monitoring and control skip incomplete revolutions.",
+                             "The sensor stream is complete again.",
+                             {"gaps": float(self.samples.lost)})
+        self._publish_metrics(r.rev, analysis, verdict)
         if images:
             self._publish_images(r.rev, analysis)
 
-    def _judge_tooth(self, rev: int, a: RevolutionAnalysis, ringing: float,
-                     transient: bool, window: np.ndarray) -> None:
-        if self.baseline is None or transient:
-            return
-        ratio = self.healthy_ratio(self.baseline, a.residual_rms)
-        evidence = self.baseline.exceeds(a.residual_rms, sigma=EVIDENCE_SIGMA,
-                                         factor=EVIDENCE_FACTOR,
-                                         floor=self.cfg.monitor.fault_floor_m_per_s2,
-                                         known_rms=ringing)
-        change = self._transition("tooth_fault", evidence)
-        if change is None:
-            return
+    def _tooth_alert(self, rev: int, verdict: ToothVerdict, a: RevolutionAnalysis,
+                     window: np.ndarray) -> None:
+        assert self.tooth.baseline is not None  # only judged revolutions change the alert
         loc = a.location
-        swt = a.swt_location or analyse_revolution(window, self.cfg).swt_location
-        values = {"residual_rms_m_per_s2": a.residual_rms, "residual_ratio": ratio,
-                  "threshold_ratio": max(EVIDENCE_FACTOR, 1 + EVIDENCE_SIGMA
-                                         * self.baseline.std / self.baseline.mean),
-                  "peak_to_background": loc.peak_to_background,
-                  "effort_n": self.effort(rev)}
-        if swt is not None:
-            values["swt_angle_deg"] = swt.angle_deg
-        if change == "clear":
+        swt = a.swt_location or analyse_revolution(window, **self.analysis).swt_location
+        values = defined_values({
+            "residual_rms_m_per_s2": a.residual_rms, "residual_ratio": verdict.ratio,
+            "threshold_ratio": self.policy.threshold_ratio(self.tooth.baseline),
+            "peak_to_background": loc.peak_to_background,
+            "effort_n": self.commands.effort_n(rev),
+            "swt_angle_deg": None if swt is None else swt.angle_deg})
+        if verdict.change == "clear":
             self._alert("tooth_fault", "info", rev, "The localised vibration of the tooth "
                         "fault has gone.", values, cleared=True)
             return
         tooth = fd.tooth_index(loc.angle_deg, self.cfg.gear.teeth)
-        self._alert("tooth_fault", "alarm" if ratio >= ALARM_FACTOR else "warning", rev,
+        self._alert("tooth_fault", verdict.severity, rev,
                     f"Tooth {tooth} (around {loc.angle_deg:.0f}° of shaft angle, "
                     f"{loc.span_deg[0]:.0f}°–{loc.span_deg[1]:.0f}°) rings the gear mesh "
-                    f"{ratio:.1f}× above its healthy level: inspect it for a crack.",
+                    f"{'far' if verdict.ratio is None else f'{verdict.ratio:.1f}×'} above its "
+                    "healthy level: inspect it for a crack.",
                     values, location=loc)
 
-    def _publish_metrics(self, rev: int, a: RevolutionAnalysis, transient: bool) -> None:
+    def _publish_metrics(self, rev: int, a: RevolutionAnalysis, verdict: ToothVerdict) -> None:
         tsa = np.mean(np.stack(list(self.history)[-TSA_REVS:]), axis=0)
         values, self.indicator_state = gear_metrics.condition_indicators(
             tsa, teeth=self.cfg.gear.teeth, samples_per_rev=self.spr,
             state=self.indicator_state)
-        values = {k: float(v) for k, v in values.items() if np.isfinite(v)}
-        values.update(residual_rms_m_per_s2=a.residual_rms, fault_angle_deg=a.location.angle_deg,
-                      peak_to_background=a.location.peak_to_background,
-                      signal_peak_to_background=a.signal_pbr,
-                      rejected=float(self.samples.rejects.total + self.states.rejects.total),
-                      effort_n=self.effort(rev), control_transient=float(transient))
-        if a.swt_location is not None:
-            values["swt_angle_deg"] = a.swt_location.angle_deg
-        if self.baseline is not None:
-            values["residual_ratio"] = self.healthy_ratio(self.baseline, a.residual_rms)
-        self.metrics_pub.send(Metrics, rev=rev, values=values)
+        self.metrics_pub.send(Metrics, rev=rev, values=defined_values({
+            **values, "residual_rms_m_per_s2": a.residual_rms,
+            "fault_angle_deg": a.location.angle_deg,
+            "peak_to_background": a.location.peak_to_background,
+            "signal_peak_to_background": a.signal_pbr,
+            "swt_angle_deg": None if a.swt_location is None else a.swt_location.angle_deg,
+            "residual_ratio": self.policy.healthy_ratio(self.tooth.baseline, a.residual_rms),
+            "rejected": float(self.samples.rejects.total + self.states.rejects.total),
+            "effort_n": self.commands.effort_n(rev),
+            "control_transient": float(verdict.transient)}))
 
     def _publish_images(self, rev: int, a: RevolutionAnalysis) -> None:
         order_max = float(a.orders[-1] + (a.orders[1] - a.orders[0]))
@@ -310,7 +289,7 @@ class MonitorNode:
                  "transients skipped", self.alert_pub.seq, self.samples.rejects.total
                  + self.states.rejects.total, dict(self.samples.rejects.counts
                                                    + self.states.rejects.counts),
-                 self.transients)
+                 self.tooth.transients)
         self.store.close()
 
 

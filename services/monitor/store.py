@@ -63,7 +63,8 @@ class AlertStore:
     def save_baseline(self, rig: str, baseline: Baseline) -> None:
         with self.db:
             self.db.execute("INSERT OR REPLACE INTO baselines VALUES (?, ?, ?, ?)",
-                            (rig, baseline.mean, baseline.std, baseline.revs))
+                            (rig, baseline.median_m_per_s2, baseline.scaled_mad_m_per_s2,
+                             baseline.revs))
 
     def load_baseline(self, rig: str) -> Baseline | None:
         row = self.db.execute("SELECT mean, std, revs FROM baselines WHERE rig = ?",
