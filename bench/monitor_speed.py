@@ -20,10 +20,10 @@ import numpy as np
 
 from common import gear_metrics, sensors
 from common.config import Config, override
-from common.gear_plant import GearPlant
 from common.messages import Metrics, TfdFrame
 from common.monitoring import analyse_revolution, image_db
 from services.monitor.service import analysis_options
+from services.plant.service import gear_plant
 
 
 def median_s(fn: Callable[[], object], repeats: int) -> float:
@@ -40,7 +40,7 @@ def main() -> None:
                    sensors={"noise_rms_m_per_s2": 0.07})
     g = cfg.gear
     opts = analysis_options(cfg)
-    plant = GearPlant(cfg)
+    plant = gear_plant(cfg)
     blocks = [plant.step() for _ in range(4 * g.samples_per_rev // cfg.plant.block_samples)]
     readings = np.concatenate([b.sensors for b in blocks], axis=1)[:, -g.samples_per_rev:]
     theta = blocks[-1].theta[0] - 2 * np.pi * (g.samples_per_rev - cfg.plant.block_samples) \

@@ -17,8 +17,8 @@ import numpy as np
 
 from common import stiffness
 from common.config import Config, override
-from common.gear_plant import GearPlant
 from common.rk4 import BlockOperator, MeshParameters, RevolutionMaps, rk4_reference
+from services.plant.service import gear_plant
 
 
 def median_rate(fn: Callable[[], int], repeats: int) -> float:
@@ -38,7 +38,7 @@ def main() -> None:
     revs = 200
 
     def plant_run() -> int:
-        plant = GearPlant(cfg)
+        plant = gear_plant(cfg)
         zero = np.zeros((3, g.samples_per_rev))
         for _ in range(revs * g.samples_per_rev // cfg.plant.block_samples):
             plant.step(zero)

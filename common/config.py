@@ -16,10 +16,10 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-SCENARIOS = ("healthy", "two-harmonic", "cracked", "dalpiaz", "table")
-Scenario = Literal["healthy", "two-harmonic", "cracked", "dalpiaz", "table"]
+from .stiffness import SCENARIOS
+
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
 
 
@@ -311,7 +311,6 @@ __all__ = [
     "IntegratorConfig",
     "MonitorConfig",
     "PlantConfig",
-    "Scenario",
     "SensorConfig",
     "StiffnessConfig",
     "from_mapping",

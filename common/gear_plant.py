@@ -34,9 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import allocation, sensors
-from .config import Config, ConfigError
 from .rk4 import BlockOperator, MeshParameters, RevolutionMaps, bandlimited_nodes, node_fractions
-from .stiffness import Stiffness, for_scenario, healthy, mesh_harmonic_part
+from .stiffness import Stiffness, mesh_harmonic_part
 
 FloatArray = NDArray[np.float64]
 
@@ -56,12 +55,13 @@ class PlantBlock:
     sensors: FloatArray  # (3, B) accelerometer readings incl. gravity and noise, m/s²
 
 
-def ideal_secondary_force(k: Stiffness, cfg: Config) -> Stiffness:
-    """The eq. 2.22 force for stiffness ``k``: ``F/k̄ ·`` (mesh-harmonic part of ``k − k̄``)."""
-    g = cfg.gear
-    k_mean, a, b = mesh_harmonic_part(k, g.teeth, g.samples_per_rev)
-    orders = g.teeth * np.arange(1, a.size + 1)
-    scale = g.load_n / k_mean
+def ideal_secondary_force(k: Stiffness, *, teeth: int, samples_per_rev: int, load_n: float
+                          ) -> Stiffness:
+    """The eq. 2.22 force (N) for stiffness ``k``: ``F/k̄ ·`` (mesh-harmonic part of
+    ``k − k̄``), from ``samples_per_rev`` samples of one revolution of k."""
+    k_mean, a, b = mesh_harmonic_part(k, teeth, samples_per_rev)
+    orders = teeth * np.arange(1, a.size + 1)
+    scale = load_n / k_mean
 
     def force(theta: FloatArray) -> FloatArray:
         phase = np.multiply.outer(theta, orders)
@@ -74,9 +74,10 @@ class _Dynamics:
     """Everything periodic in the revolution for one stiffness function: the RK4 maps, one
     block operator per block phase, k(θ) and the ideal secondary force over a revolution."""
 
-    def __init__(self, cfg: Config, k: Stiffness, params: MeshParameters, ideal: bool) -> None:
+    def __init__(self, k: Stiffness, params: MeshParameters, *, block_samples: int,
+                 teeth: int, ideal: bool) -> None:
         self.maps = RevolutionMaps.build(params, k)
-        spr, block = cfg.gear.samples_per_rev, cfg.plant.block_samples
+        spr = params.samples_per_rev
         self.k = k(params.sample_angles(0, spr))
         nodes = None
         self.ideal_force = np.zeros(spr)
@@ -84,49 +85,93 @@ class _Dynamics:
             frac = node_fractions(params.substeps)
             theta_nodes = params.sample_angles(0, spr)[:, None] + (
                 2 * np.pi * frac[None, :] / spr)
-            nodes = ideal_secondary_force(k, cfg)(theta_nodes)
+            nodes = ideal_secondary_force(k, teeth=teeth, samples_per_rev=spr,
+                                          load_n=params.load_n)(theta_nodes)
             self.ideal_force = nodes[:, 0]
-        self.offsets = self.maps.offsets(cfg.gear.load_n, nodes)
-        self.ops = [BlockOperator.build(self.maps, start, block)
-                    for start in range(0, spr, block)]
+        self.offsets = self.maps.offsets(params.load_n, nodes)
+        self.ops = [BlockOperator.build(self.maps, start, block_samples)
+                    for start in range(0, spr, block_samples)]
 
 
 class GearPlant:
-    """The mesh model with actuators and sensors, stepped in blocks of ``plant.block_samples``.
+    """The mesh model with actuators and sensors, stepped in blocks of ``block_samples``.
 
-    The stiffness is healthy before ``plant.fault_onset_rev`` and the scenario's after it
-    (from the start when the onset is 0). Noise is drawn from a generator seeded with
-    ``sensors.seed``, one (3, B) draw per block.
+    Parameters (keyword-only, SI units)
+    ----------
+    stiffness : callable
+        k(θ) (N/m) of the shaft angle (rad), periodic in one revolution
+        (:mod:`common.stiffness`), from ``fault_onset_rev`` on.
+    healthy_stiffness : callable, optional
+        k(θ) before ``fault_onset_rev`` (default: ``stiffness`` throughout).
+    fault_onset_rev : int
+        First revolution of ``stiffness`` (0: from the start).
+    mass_kg, damping_ratio, k0_n_per_m, load_n : float
+        The mesh of eq. 2.10: m, ζ = c/(2√(k0 m)), the mean stiffness k0 (the start is the
+        static deflection F/k0) and the load F.
+    teeth : int
+        Teeth of the gear (the mesh orders of the ideal secondary force).
+    shaft_hz : float
+        Shaft speed.
+    samples_per_rev, block_samples : int
+        Samples per revolution, and per :meth:`step` (must divide it).
+    substeps_per_sample : int
+        RK4 steps per sample.
+    initial_angle_rad : float
+        θ0, the shaft angle of sample 0.
+    pitch_radius_m, actuator_radius_m, sensor_radius_m : float
+        r0 (where the mesh force acts), r (the three actuators) and the accelerometers'
+        radius.
+    pressure_angle_deg : float
+        φ, the line of action.
+    gear_mass_kg : float
+        Mass of the instrumented gear (its centre's motion).
+    gravity_m_per_s2, noise_rms_m_per_s2 : float
+        Gravity seen by the rotating sensors; white noise on each reading.
+    seed : int
+        Of the noise generator: one (3, B) draw per block.
+    ideal_control : bool
+        Apply the secondary force of eq. 2.22 in closed form instead of the actuators'.
     """
 
-    def __init__(self, cfg: Config, *, ideal_control: bool = False) -> None:
-        g, p = cfg.gear, cfg.plant
-        if g.samples_per_rev % p.block_samples:
-            raise ConfigError(
-                f"plant.block_samples = {p.block_samples}: must divide "
-                f"gear.samples_per_rev = {g.samples_per_rev}"
-            )
-        self.cfg = cfg
+    def __init__(self, *, stiffness: Stiffness, mass_kg: float, damping_ratio: float,
+                 k0_n_per_m: float, load_n: float, teeth: int, shaft_hz: float,
+                 samples_per_rev: int, block_samples: int, pitch_radius_m: float,
+                 actuator_radius_m: float, sensor_radius_m: float, pressure_angle_deg: float,
+                 gear_mass_kg: float, healthy_stiffness: Stiffness | None = None,
+                 fault_onset_rev: int = 0, substeps_per_sample: int = 4,
+                 initial_angle_rad: float = 0.0, gravity_m_per_s2: float = 9.81,
+                 noise_rms_m_per_s2: float = 0.0, seed: int = 0,
+                 ideal_control: bool = False) -> None:
+        if block_samples < 1 or samples_per_rev % block_samples:
+            raise ValueError(f"Parameter {block_samples=} does not divide {samples_per_rev=}!")
         self.params = MeshParameters(
-            mass_kg=g.mass_kg, damping_n_s_per_m=g.damping_n_s_per_m, load_n=g.load_n,
-            shaft_rad_per_s=2 * math.pi * g.shaft_hz, samples_per_rev=g.samples_per_rev,
-            substeps=cfg.integrator.substeps_per_sample,
-            initial_angle_rad=math.radians(g.initial_angle_deg),
+            mass_kg=mass_kg,
+            damping_n_s_per_m=2.0 * damping_ratio * math.sqrt(k0_n_per_m * mass_kg),
+            load_n=load_n, shaft_rad_per_s=2 * math.pi * shaft_hz,
+            samples_per_rev=samples_per_rev, substeps=substeps_per_sample,
+            initial_angle_rad=initial_angle_rad,
         )
-        faulty = _Dynamics(cfg, for_scenario(cfg, p.scenario), self.params, ideal_control)
-        self._before = faulty
-        if p.fault_onset_rev > 0 and p.scenario != "healthy":
-            base = healthy(g.k0_n_per_m, g.alpha, g.teeth)
-            self._before = _Dynamics(cfg, base, self.params, ideal_control)
-        self._after = faulty
-        self.block_samples = p.block_samples
-        self.samples_per_rev = g.samples_per_rev
+        def dynamics(k: Stiffness) -> _Dynamics:
+            return _Dynamics(k, self.params, block_samples=block_samples, teeth=teeth,
+                             ideal=ideal_control)
+
+        self._after = dynamics(stiffness)
+        self._before = self._after
+        if fault_onset_rev > 0 and healthy_stiffness is not None:
+            self._before = dynamics(healthy_stiffness)
+        self.fault_onset_rev = fault_onset_rev
+        self.block_samples = block_samples
+        self.samples_per_rev = samples_per_rev
+        self.fs_hz = shaft_hz * samples_per_rev
         self.next_index = 0
-        self.state = np.array([g.load_n / g.k0_n_per_m, 0.0])
-        self._rng = np.random.default_rng(cfg.sensors.seed)
-        self._gain = sensors.torsional_gain(g.sensor_radius_m, g.pitch_radius_m,
-                                            g.pressure_angle_deg)
-        phi = math.radians(g.pressure_angle_deg)
+        self.state = np.array([load_n / k0_n_per_m, 0.0])
+        self.gear_mass_kg = gear_mass_kg
+        self.gravity_m_per_s2 = gravity_m_per_s2
+        self.noise_rms_m_per_s2 = noise_rms_m_per_s2
+        self._rng = np.random.default_rng(seed)
+        self._gain = sensors.torsional_gain(sensor_radius_m, pitch_radius_m, pressure_angle_deg)
+        phi = math.radians(pressure_angle_deg)
+        self._geometry = {"r": actuator_radius_m, "r0": pitch_radius_m, "phi": phi}
         self._line = np.array([[math.sin(phi)], [math.cos(phi)]])
         self._theta_rev = self.params.sample_angles(0, self.samples_per_rev)
         self._trig = sensors.sensor_trig(self._theta_rev)
@@ -148,10 +193,8 @@ class GearPlant:
             spr = self.samples_per_rev
             return np.zeros(spr), np.zeros((2, spr)), dyn.offsets
         if self._cache_drive is not drive or self._cache_dyn is not dyn:
-            g = self.cfg.gear
             held, cx, cy = allocation.equivalent_secondary_force(
-                drive, self._theta_rev, r=g.actuator_radius_m, r0=g.pitch_radius_m,
-                phi=math.radians(g.pressure_angle_deg))
+                drive, self._theta_rev, **self._geometry)
             nodes = bandlimited_nodes(held, self.params.substeps)
             offsets = dyn.offsets + dyn.maps.offsets(0.0, nodes)
             self._cache_drive, self._cache_dyn = drive, dyn
@@ -161,9 +204,9 @@ class GearPlant:
     def step(self, drive: FloatArray | None = None) -> PlantBlock:
         """Advance one block under ``drive``: the actuator forces (3, samples_per_rev), N, of
         the current revolution; None → zero."""
-        cfg, g, block = self.cfg, self.cfg.gear, self.block_samples
+        p, block = self.params, self.block_samples
         start = self.next_index
-        dyn = self._after if self.rev >= cfg.plant.fault_onset_rev else self._before
+        dyn = self._after if self.rev >= self.fault_onset_rev else self._before
         offset = start % self.samples_per_rev
         sl = slice(offset, offset + block)
         held_rev, act_xy_rev, offsets = self._drive_terms(drive, dyn)
@@ -173,15 +216,14 @@ class GearPlant:
         self.next_index = start + block
         x, v = states[:-1, 0], states[:-1, 1]
         delta_f = held + dyn.ideal_force[sl]
-        accel = (g.load_n + delta_f - g.damping_n_s_per_m * v - dyn.k[sl] * x) / g.mass_kg
-        centre = (self._line * (held - g.mass_kg * accel) + act_xy_rev[:, sl]) / g.gear_mass_kg
+        accel = (p.load_n + delta_f - p.damping_n_s_per_m * v - dyn.k[sl] * x) / p.mass_kg
+        centre = (self._line * (held - p.mass_kg * accel) + act_xy_rev[:, sl]) / self.gear_mass_kg
         torsional = self._gain * accel
         trig = (self._trig[0][:, sl], self._trig[1][:, sl])
         readings = sensors.readings(trig, torsional, centre[0], centre[1],
-                                    cfg.sensors.gravity_m_per_s2)
-        if cfg.sensors.noise_rms_m_per_s2 > 0:
-            readings += cfg.sensors.noise_rms_m_per_s2 * self._rng.standard_normal(
-                readings.shape)
+                                    self.gravity_m_per_s2)
+        if self.noise_rms_m_per_s2 > 0:
+            readings += self.noise_rms_m_per_s2 * self._rng.standard_normal(readings.shape)
         theta = self.params.sample_angles(start, block)
         return PlantBlock(start, theta, x, accel, dyn.k[sl], delta_f, torsional, centre,
                           readings)

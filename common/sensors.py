@@ -57,15 +57,11 @@ def fuse(trig: tuple[FloatArray, FloatArray], sensors: FloatArray, gravity_m_per
     return torsional, centre_x, centre_y
 
 
-def mesh_acceleration(samples: FloatArray, *, start_angle_rad: float, sensor_radius_m: float,
-                      pitch_radius_m: float, pressure_angle_deg: float,
-                      gravity_m_per_s2: float) -> FloatArray:
-    """The mesh acceleration x'' (m/s², shape (spr,)) over one revolution from the three
-    readings ``samples`` (3, spr) m/s², sample k at shaft angle ``start_angle_rad + 2πk/spr``:
-    the torsional part of :func:`fuse` divided by :func:`torsional_gain`."""
-    spr = samples.shape[1]
-    theta = start_angle_rad + 2 * np.pi * np.arange(spr) / spr
-    torsional, _, _ = fuse(sensor_trig(theta), samples, gravity_m_per_s2)
-    mesh: FloatArray = torsional / torsional_gain(sensor_radius_m, pitch_radius_m,
-                                                  pressure_angle_deg)
+def mesh_acceleration(samples: FloatArray, *, sensor_radius_m: float, pitch_radius_m: float,
+                      pressure_angle_deg: float) -> FloatArray:
+    """The mesh acceleration x'' (m/s², shape (n,)) from the three readings ``samples``
+    (3, n) m/s²: the torsional part of :func:`fuse` — their mean, in which the centre motion
+    and gravity cancel at every shaft angle — divided by :func:`torsional_gain`."""
+    mesh: FloatArray = samples.mean(axis=0) / torsional_gain(sensor_radius_m, pitch_radius_m,
+                                                             pressure_angle_deg)
     return mesh

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import Config
 from .gear_plant import GearPlant
 
 FloatArray = NDArray[np.float64]
@@ -31,23 +30,23 @@ class SimResult:
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
 
 
-def simulate(cfg: Config, revs: int, *, ideal_control: bool = False) -> SimResult:
-    """Run ``revs`` revolutions from the static deflection ``x = F/k0``."""
+def simulate(plant: GearPlant, revs: int) -> SimResult:
+    """Run ``plant`` (freshly built: from the static deflection ``x = F/k0``) for ``revs``
+    revolutions without actuator drive."""
     if revs < 1:
         raise ValueError(f"Parameter {revs=} is not an integer >= 1!")
-    plant = GearPlant(cfg, ideal_control=ideal_control)
-    n_blocks = revs * cfg.gear.samples_per_rev // cfg.plant.block_samples
+    n_blocks = revs * plant.samples_per_rev // plant.block_samples
     blocks = [plant.step() for _ in range(n_blocks)]
 
     def cat(name: str) -> FloatArray:
         return np.concatenate([getattr(b, name) for b in blocks], axis=-1)
 
-    fs = cfg.gear.fs_hz
+    fs = plant.fs_hz
     return SimResult(
-        t=np.arange(n_blocks * cfg.plant.block_samples) / fs, theta=cat("theta"), x=cat("x"),
+        t=np.arange(n_blocks * plant.block_samples) / fs, theta=cat("theta"), x=cat("x"),
         accel=cat("accel"), stiffness=cat("stiffness"),
         secondary_force=cat("secondary_force"), sensors=cat("sensors"), fs=fs,
-        samples_per_rev=cfg.gear.samples_per_rev,
+        samples_per_rev=plant.samples_per_rev,
     )
 
 

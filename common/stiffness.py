@@ -11,14 +11,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import Config, ConfigError
-
 FloatArray = NDArray[np.float64]
 Stiffness = Callable[[FloatArray], FloatArray]
+Scenario = Literal["healthy", "two-harmonic", "cracked", "dalpiaz", "table"]
+SCENARIOS: tuple[Scenario, ...] = ("healthy", "two-harmonic", "cracked", "dalpiaz", "table")
 
 
 def healthy(k0: float, alpha: float, teeth: int) -> Stiffness:
@@ -79,40 +80,46 @@ def dalpiaz_meneghetti(k0: float, teeth: int, double_fraction: float,
 def tabulated(path: str | Path) -> Stiffness:
     """k(θ) from a two-column text file ``θ_deg  k_n_per_m``, linearly interpolated, periodic.
 
-    Raises :class:`ConfigError` if the file is unreadable, has fewer than two rows, angles
+    Raises ValueError if the file is unreadable, has fewer than two rows, angles
     outside [0, 360) or not increasing, or a non-positive stiffness.
     """
     try:
         table = np.loadtxt(path, ndmin=2, comments="#")
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"stiffness.table_file = {str(path)!r}: {exc}") from exc
+        raise ValueError(f"stiffness table {str(path)!r}: {exc}") from exc
     if table.shape[1] != 2 or table.shape[0] < 2:
-        raise ConfigError(f"stiffness.table_file = {str(path)!r}: need ≥ 2 rows of 2 columns")
+        raise ValueError(f"stiffness table {str(path)!r}: need ≥ 2 rows of 2 columns")
     deg, k = table[:, 0], table[:, 1]
     if np.any(np.diff(deg) <= 0) or deg[0] < 0 or deg[-1] >= 360:
-        raise ConfigError(f"stiffness.table_file = {str(path)!r}: angles must increase in [0, 360)")
+        raise ValueError(f"stiffness table {str(path)!r}: angles must increase in [0, 360)")
     if not np.all(np.isfinite(k)) or np.any(k <= 0):
-        raise ConfigError(f"stiffness.table_file = {str(path)!r}: stiffness must be finite and > 0")
+        raise ValueError(f"stiffness table {str(path)!r}: stiffness must be finite and > 0")
     return lambda theta: np.interp(np.degrees(theta) % 360.0, deg, k, period=360.0)
 
 
-def for_scenario(cfg: Config, scenario: str) -> Stiffness:
-    """The stiffness function that ``scenario`` names, with the parameters of ``cfg``."""
-    g, st = cfg.gear, cfg.stiffness
-    base = healthy(g.k0_n_per_m, g.alpha, g.teeth)
+def for_scenario(scenario: Scenario, *, k0_n_per_m: float, alpha: float, teeth: int,
+                 alpha2: float = 0.05, crack_depth: float = 0.1,
+                 crack_start_deg: float = 180.0, crack_end_deg: float = 200.0,
+                 crack_profile: str = "step", dm_double_fraction: float = 0.4,
+                 dm_double_amplitude: float = 0.3, dm_single_amplitude: float = 0.1,
+                 table_file: str | Path = "") -> Stiffness:
+    """The stiffness function that ``scenario`` names: ``healthy`` (eq. 2.12, with k0, α and
+    N), ``two-harmonic`` (α2), ``cracked`` (the healthy one with ``crack_depth`` lost over
+    ``crack_start_deg``–``crack_end_deg``, ``crack_profile`` step or smooth), ``dalpiaz``
+    (the ``dm_*`` shape) or ``table`` (``table_file``). The defaults are the report's."""
     if scenario == "healthy":
-        return base
+        return healthy(k0_n_per_m, alpha, teeth)
     if scenario == "two-harmonic":
-        return two_harmonic(g.k0_n_per_m, g.alpha, st.alpha2, g.teeth)
+        return two_harmonic(k0_n_per_m, alpha, alpha2, teeth)
     if scenario == "cracked":
-        return cracked(base, st.crack_depth, st.crack_start_deg, st.crack_end_deg,
-                       st.crack_profile)
+        return cracked(healthy(k0_n_per_m, alpha, teeth), crack_depth, crack_start_deg,
+                       crack_end_deg, crack_profile)
     if scenario == "dalpiaz":
-        return dalpiaz_meneghetti(g.k0_n_per_m, g.teeth, st.dm_double_fraction,
-                                  st.dm_double_amplitude, st.dm_single_amplitude)
+        return dalpiaz_meneghetti(k0_n_per_m, teeth, dm_double_fraction, dm_double_amplitude,
+                                  dm_single_amplitude)
     if scenario == "table":
-        return tabulated(st.table_file)
-    raise ConfigError(f"unknown scenario {scenario!r}")
+        return tabulated(table_file)
+    raise ValueError(f"unknown scenario {scenario!r}: one of {SCENARIOS}")
 
 
 def mesh_harmonic_part(k: Stiffness, teeth: int, samples_per_rev: int

@@ -1,6 +1,13 @@
 """``meshguard``: the one command-line entry point. Each subcommand only parses and wires.
 
 Exit codes: 0 success, 1 runtime failure (reported on stderr), 2 bad usage or configuration.
+
+Commands. Each command has one ``register(sub)`` function that adds its parser
+(``sub.add_parser(...)``) and its handler (``p.set_defaults(handler=fn)``, ``fn(args) -> int``
+the exit code); :data:`COMMANDS` lists them and :func:`main` calls the parsed command's
+handler. A command in a module of its own (a plug-in) exposes such a ``register`` and adds
+one line to :data:`COMMANDS`; it imports its heavy dependencies inside its handler, so that
+``meshguard --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeAlias
 
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
@@ -62,14 +69,11 @@ def _control_options(p: argparse.ArgumentParser, *, flag: str = "--mode") -> Non
                    help="stay off for the first K revolutions (a baseline)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="meshguard", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Active cancellation of gear-mesh vibration and gear condition "
-                    "monitoring (Chen & Brennan), as services on Eclipse Zenoh.",
-        epilog=EXAMPLES)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+Handler: TypeAlias = Callable[[argparse.Namespace], int]
+Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
+
+def _add_sim(sub: Subparsers) -> None:
     sim = sub.add_parser(
         "sim", help="run the gear model offline (no bus) and summarise or save it",
         description="Integrate the mesh model m x'' + c x' + k(θ) x = F + ΔF (eq. 2.10) with "
@@ -82,14 +86,30 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="FILE.npz", help="save t, theta, x, accel, stiffness, "
                      "secondary_force, sensors, fs, samples_per_rev")
     sim.add_argument("--json", action="store_true", help="print the summary as JSON")
+    sim.set_defaults(handler=cmd_sim)
 
+
+def _add_router(sub: Subparsers) -> None:
     router = sub.add_parser(
         "router", help="run the zenoh router (a Python router session)",
         description="Run the zenoh router every MeshGuard service connects to as a client "
                     "(zenoh's router is a Python session in router mode; no zenohd needed).")
     router.add_argument("--listen", default="tcp/127.0.0.1:7447",
                         help="endpoint to listen on (tcp/127.0.0.1:7447)")
+    router.set_defaults(handler=cmd_router)
 
+
+SERVICE_HELP = {
+    "allocator": "control/command → actuator/drive (eqs 3.1–3.12), force and slew limits, "
+                 "watchdog",
+    "controller": "sensor/accel → control/command: the adaptive harmonic controller "
+                  "(eqs 4.1–4.5)",
+    "monitor": "sensor/accel + control/state → monitor/alerts, metrics, tfd: sliding "
+               "pseudo-WVD and SWT, condition indicators, tooth-fault location (eqs 5.1–5.8)",
+}
+
+
+def _add_run(sub: Subparsers) -> None:
     run = sub.add_parser("run", help="run one service as this process",
                          description="Run one MeshGuard service; it connects to the router "
                                      "and stops cleanly on Ctrl-C or SIGTERM.")
@@ -105,25 +125,21 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--lockstep", action="store_true",
                        help="wait (bounded) for each revolution's drive before simulating it")
     plant.add_argument("--revs", type=int, help="stop cleanly after N revolutions")
-
-    for name, text in (("allocator", "control/command → actuator/drive (eqs 3.1–3.12), "
-                                      "force and slew limits, watchdog"),
-                       ("controller", "sensor/accel → control/command: the adaptive harmonic "
-                                      "controller (eqs 4.1–4.5)"),
-                       ("monitor", "sensor/accel + control/state → monitor/alerts, metrics, "
-                                   "tfd: sliding pseudo-WVD and SWT, condition indicators, "
-                                   "tooth-fault location (eqs 5.1–5.8)")):
+    plant.set_defaults(handler=run_plant)
+    for name, text in SERVICE_HELP.items():
         svc = services.add_parser(name, help=text, description=text)
         _common(svc)
         if name == "controller":
             _control_options(svc)
+        svc.set_defaults(handler=RUN_SERVICE[name])
 
+
+def _add_up(sub: Subparsers) -> None:
     up = sub.add_parser(
         "up", help="start a router and every service as child processes",
         description="Start a zenoh router and plant, allocator, controller and monitor as "
-                    "separate "
-                    "processes on loopback; print a line per service when it is up; stop "
-                    "after --revs or on Ctrl-C/SIGTERM (exit 0).")
+                    "separate processes on loopback; print a line per service when it is up; "
+                    "stop after --revs or on Ctrl-C/SIGTERM (exit 0).")
     _common(up)
     _model_options(up)
     _control_options(up, flag="--control")
@@ -131,14 +147,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="plant pace, × real time; 0 = unpaced (1)")
     up.add_argument("--lockstep", action="store_true", help="plant waits for each drive")
     up.add_argument("--revs", type=int, help="stop everything after N plant revolutions")
+    up.set_defaults(handler=cmd_up)
 
+
+def _add_status(sub: Subparsers) -> None:
     status = sub.add_parser("status", help="list the live services of each rig",
                             description="List live services (rig, service, pid) from their "
                                         "liveliness tokens.")
     _common(status, rig_help="rig id, or '*' for all rigs (default '*')")
     status.add_argument("--json", action="store_true", help="print JSON")
     status.add_argument("--timeout", type=float, default=2.0, help="seconds to wait (2)")
+    status.set_defaults(handler=cmd_status)
 
+
+def _add_alerts(sub: Subparsers) -> None:
     alerts = sub.add_parser(
         "alerts", help="follow live fault alerts, or print the stored history",
         description="Follow monitor/alerts (one line per alert), or with --history print the "
@@ -152,7 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     alerts.add_argument("--json", action="store_true", help="one JSON object per line")
     alerts.add_argument("--timeout", type=float, default=5.0,
                         help="with --history: seconds to wait for the monitor (5)")
+    alerts.set_defaults(handler=cmd_alerts)
 
+
+def _add_echo(sub: Subparsers) -> None:
     echo = sub.add_parser("echo", help="print every message on a topic as a JSON line",
                           description="Subscribe to a MeshGuard topic (e.g. sensor/accel, "
                                       "control/state, 'monitor/**') and print each decoded "
@@ -163,6 +188,21 @@ def build_parser() -> argparse.ArgumentParser:
     echo.add_argument("--timeout", type=float, metavar="S",
                       help="give up after S seconds (exit 1 if --count not reached)")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
+    echo.set_defaults(handler=cmd_echo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every command: each ``register(sub)`` in :data:`COMMANDS` adds one
+    (``sub.add_parser(...)``) and sets its handler (``set_defaults(handler=fn)``, with
+    ``fn(args) -> int`` the exit code)."""
+    parser = argparse.ArgumentParser(
+        prog="meshguard", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Active cancellation of gear-mesh vibration and gear condition "
+                    "monitoring (Chen & Brennan), as services on Eclipse Zenoh.",
+        epilog=EXAMPLES)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for register in COMMANDS:
+        register(sub)
     return parser
 
 
@@ -198,12 +238,13 @@ def _config_and_rig_selector(args: argparse.Namespace, *, default: str | None
 def cmd_sim(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from common.simulation import simulate, summary
+    from common.simulation import summary
+    from services.plant.service import simulate_config
 
     cfg = load_config(args)
     if args.revs < 1:
         raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
-    result = simulate(cfg, args.revs, ideal_control=args.control == "ideal")
+    result = simulate_config(cfg, args.revs, ideal_control=args.control == "ideal")
     orders = tuple(cfg.gear.teeth * n for n in (1, 2, 3))
     info: dict[str, Any] = {"scenario": cfg.plant.scenario, "control": args.control,
                             **summary(result, orders),
@@ -240,34 +281,50 @@ def cmd_router(args: argparse.Namespace) -> int:
     return _with_stop(lambda stop: router.run(args.listen, stop))
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def run_plant(args: argparse.Namespace) -> int:
+    from services.plant.service import PlantOptions
+    from services.plant.service import run as run_service
     from services.runtime import setup_logging
 
     cfg = load_config(args)
-    setup_logging(args.service)
-    if args.service == "plant":
-        from services.plant.service import PlantOptions
-        from services.plant.service import run as run_plant
+    if args.revs is not None and args.revs < 1:
+        raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
+    if args.speed < 0:
+        raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
+    setup_logging("plant")
+    opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
+    return _with_stop(lambda stop: run_service(cfg, opts, stop))
 
-        if args.revs is not None and args.revs < 1:
-            raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
-        if args.speed < 0:
-            raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
-        opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
-        return _with_stop(lambda stop: run_plant(cfg, opts, stop))
-    if args.service == "allocator":
-        from services.allocator.service import run as run_allocator
 
-        return _with_stop(lambda stop: run_allocator(cfg, stop))
-    if args.service == "controller":
-        from services.controller.service import run as run_controller
+def run_allocator(args: argparse.Namespace) -> int:
+    from services.allocator.service import run as run_service
 
-        return _with_stop(lambda stop: run_controller(cfg, stop))
-    if args.service == "monitor":
-        from services.monitor.service import run as run_monitor
+    return _run_service("allocator", run_service, args)
 
-        return _with_stop(lambda stop: run_monitor(cfg, stop))
-    raise ConfigError(f"unknown service {args.service!r}")  # pragma: no cover - argparse
+
+def run_controller(args: argparse.Namespace) -> int:
+    from services.controller.service import run as run_service
+
+    return _run_service("controller", run_service, args)
+
+
+def run_monitor(args: argparse.Namespace) -> int:
+    from services.monitor.service import run as run_service
+
+    return _run_service("monitor", run_service, args)
+
+
+def _run_service(name: str, run_service: Callable[[Config, Any], int],
+                 args: argparse.Namespace) -> int:
+    from services.runtime import setup_logging
+
+    cfg = load_config(args)
+    setup_logging(name)
+    return _with_stop(lambda stop: run_service(cfg, stop))
+
+
+RUN_SERVICE: dict[str, Handler] = {
+    "allocator": run_allocator, "controller": run_controller, "monitor": run_monitor}
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
@@ -352,16 +409,18 @@ def cmd_alerts(args: argparse.Namespace) -> int:
                                                  stop=stop))
 
 
-COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
-    "sim": cmd_sim, "router": cmd_router, "run": cmd_run, "echo": cmd_echo, "up": cmd_up,
-    "status": cmd_status, "alerts": cmd_alerts,
-}
+# One register function per command, in --help order; a plug-in command module adds
+# its own ``register(sub)`` here.
+COMMANDS: list[Callable[[Subparsers], None]] = [
+    _add_sim, _add_router, _add_run, _add_up, _add_status, _add_alerts, _add_echo,
+]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    handler: Handler = args.handler
     try:
-        return COMMANDS[args.command](args)
+        return handler(args)
     except ConfigError as exc:
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
         return 2

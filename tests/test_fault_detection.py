@@ -11,9 +11,9 @@ from common import fault_detection as fd
 from common.config import Config, ConfigError, override
 from common.messages import Alert
 from common.monitoring import RevolutionAnalysis, analyse_revolution
-from common.simulation import simulate
 from services.monitor.service import analysis_options
 from services.monitor.store import AlertStore
+from services.plant.service import simulate_config as simulate
 
 CRACKED = override(Config(), plant={"scenario": "cracked"})
 

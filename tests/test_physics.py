@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 
 from common import closed_forms as cf
 from common import stiffness
-from common.config import Config, ConfigError, override
+from common.config import Config, override
 from common.rk4 import (
     BlockOperator,
     MeshParameters,
@@ -20,7 +20,8 @@ from common.rk4 import (
     node_fractions,
     rk4_reference,
 )
-from common.simulation import order_amplitudes, simulate
+from common.simulation import order_amplitudes
+from services.plant.service import simulate_config as simulate
 
 CFG = Config()
 G = CFG.gear
@@ -270,5 +271,5 @@ def test_tabulated_stiffness_reproduces_the_function_it_samples(tmp_path: Path) 
 def test_bad_stiffness_table_is_a_config_error(tmp_path: Path, text: str, message: str) -> None:
     table = tmp_path / "k.txt"
     table.write_text(text)
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ValueError, match=message):
         stiffness.tabulated(table)

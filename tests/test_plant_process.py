@@ -11,7 +11,7 @@ from common import keys
 from common.bus import Inbox
 from common.config import Config, override
 from common.messages import SampleBlock, SensorInfo, decode
-from common.simulation import simulate
+from services.plant.service import simulate_config as simulate
 from tests.conftest import Spawn
 
 

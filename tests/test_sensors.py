@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from common import allocation, sensors
 from common.config import Config, override
-from common.gear_plant import GearPlant
+from services.plant.service import gear_plant
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 
@@ -40,7 +40,7 @@ def test_plant_sensors_recover_model_accelerations() -> None:
     to 1e-9, with the actuators driven by an allocated (so unbalanced-free) force."""
     cfg = Config()
     g = cfg.gear
-    plant = GearPlant(cfg)
+    plant = gear_plant(cfg)
     theta_rev = plant.params.sample_angles(0, g.samples_per_rev)
     forces = allocation.actuator_forces(30.0 * np.cos(16 * theta_rev), theta_rev,
                                         r=g.actuator_radius_m, r0=g.pitch_radius_m,
@@ -65,7 +65,7 @@ def test_plant_sensors_recover_model_accelerations() -> None:
 def test_allocation_error_shows_up_as_vibration() -> None:
     """Driving one actuator alone (a broken allocation) shakes the gear centre."""
     cfg = Config()
-    good, bad = GearPlant(cfg), GearPlant(cfg)
+    good, bad = gear_plant(cfg), gear_plant(cfg)
     forces = np.zeros((3, cfg.gear.samples_per_rev))
     forces[0] = 50.0
     a = good.step(np.zeros_like(forces))
@@ -76,7 +76,25 @@ def test_allocation_error_shows_up_as_vibration() -> None:
 
 def test_noise_is_seeded() -> None:
     cfg = override(Config(), sensors={"noise_rms_m_per_s2": 0.01, "seed": 7})
-    one, two = GearPlant(cfg).step(), GearPlant(cfg).step()
+    one, two = gear_plant(cfg).step(), gear_plant(cfg).step()
     assert np.array_equal(one.sensors, two.sensors)
-    quiet = GearPlant(Config()).step()
+    quiet = gear_plant(Config()).step()
     assert 0.005 < np.std(one.sensors - quiet.sensors) < 0.02
+
+
+def test_mesh_acceleration_of_a_revolution_is_the_models() -> None:
+    """The one fusion every consumer uses: three readings that start at a shaft angle that is
+    not 0 (gravity and the centre motion cancel at every angle) give the model's mesh
+    acceleration x''."""
+    cfg = override(Config(), gear={"initial_angle_deg": 37.0})
+    g = cfg.gear
+    plant = gear_plant(cfg)
+    plant.step()  # start mid-way: the revolution below starts at sample 64
+    blocks = [plant.step() for _ in range(g.samples_per_rev // cfg.plant.block_samples)]
+    samples = np.concatenate([b.sensors for b in blocks], axis=1)
+    accel = np.concatenate([b.accel for b in blocks])
+    x = sensors.mesh_acceleration(
+        samples, sensor_radius_m=g.sensor_radius_m, pitch_radius_m=g.pitch_radius_m,
+        pressure_angle_deg=g.pressure_angle_deg)
+    assert np.abs(accel).max() > 0.1
+    assert np.allclose(x, accel, rtol=0, atol=1e-9)

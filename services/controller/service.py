@@ -84,9 +84,8 @@ class ControllerNode:
     def on_revolution(self, r: Revolution) -> None:
         g = self.cfg.gear
         error = sensors.mesh_acceleration(  # x'', m/s²
-            r.samples, start_angle_rad=r.angle_rad, sensor_radius_m=g.sensor_radius_m,
-            pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg,
-            gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2)
+            r.samples, sensor_radius_m=g.sensor_radius_m, pitch_radius_m=g.pitch_radius_m,
+            pressure_angle_deg=g.pressure_angle_deg)
         coeffs = hc.revolution_coefficients(error, self.orders, spr=self.spr,
                                             theta_start=r.angle_rad)
         cost = hc.revolution_cost(error)

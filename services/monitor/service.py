@@ -179,9 +179,8 @@ class MonitorNode:
     def on_revolution(self, r: Revolution) -> None:
         g = self.cfg.gear
         self.history.append(sensors.mesh_acceleration(
-            r.samples, start_angle_rad=r.angle_rad, sensor_radius_m=g.sensor_radius_m,
-            pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg,
-            gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2))
+            r.samples, sensor_radius_m=g.sensor_radius_m, pitch_radius_m=g.pitch_radius_m,
+            pressure_angle_deg=g.pressure_angle_deg))
         window_revs = self.cfg.monitor.window_samples // self.spr
         if len(self.history) < window_revs:
             return  # the first analysis window is not full yet
