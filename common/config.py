@@ -150,7 +150,6 @@ class MonitorConfig:
 @dataclass(frozen=True)
 class BusConfig:
     router_endpoint: str = field(default="tcp/127.0.0.1:7447")
-    dashboard_port: int = _num(8080, 1, 65535, "dashboard HTTP port")
 
 
 @dataclass(frozen=True)

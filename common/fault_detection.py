@@ -2,8 +2,8 @@
 
 A cracked tooth lowers the mesh stiffness over a short span of shaft angle; each revolution the
 mesh then rings at its natural frequency from the span's edges (report §6.2, fig. 6.2b–d). We
-look for that in the residual signal (mesh harmonics and the lowest shaft orders removed,
-:func:`residual_mask`), whose instantaneous power along the revolution comes from a
+look for that in the residual signal (mesh harmonics and shaft orders 0–3 removed,
+``common.gear_metrics.residual_mask``), whose instantaneous power along the revolution comes from a
 time-frequency distribution's time marginal (``common.tfd``; for the pseudo-WVD it is the
 lag-windowed local power).
 
@@ -23,7 +23,6 @@ revolutions.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 from dataclasses import dataclass, replace
@@ -35,19 +34,6 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 Change = Literal["raise", "clear"]  # an alert's transition
 MAD_TO_STD = 1.4826  # 1/Φ⁻¹(3/4): the MAD of Gaussian scatter is 0.6745 standard deviations
-
-
-@functools.lru_cache(maxsize=16)
-def residual_mask(n_bins: int, *, teeth: int, min_order: int = 3, revs: int = 1
-                  ) -> FloatArray:
-    """Weights (0/1) over the ``rfft`` bins of ``revs`` whole revolutions (bin b is shaft
-    order b/revs) that keep the residual: the mesh harmonics (orders k·teeth) and the orders
-    below ``min_order`` removed; non-synchronous bins stay."""
-    bins = np.arange(n_bins)
-    mesh = bins % (teeth * revs) == 0
-    mask: FloatArray = np.where(mesh | (bins < min_order * revs), 0.0, 1.0)
-    mask.flags.writeable = False
-    return mask
 
 
 def ringing_decay(damping_ratio: float, natural_rad_per_s: float, step_s: float) -> float:

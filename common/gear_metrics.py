@@ -7,7 +7,8 @@ fundamental is order ``teeth``. The TSA is split in the order domain by zeroing 
 * regular signal ``x_reg``: the mesh harmonics ``h * teeth`` (``h >= 1``, up to the Nyquist
   order) and the first ``shaft_harmonics`` shaft orders;
 * residual signal ``r = x - mean(x) - x_reg`` (mesh harmonics, shaft orders and DC
-  removed);
+  removed; :func:`residual_mask` is this one definition of "residual" in MeshGuard, also the
+  monitor's, ``common.monitoring``);
 * difference signal ``d``: the residual with the first ``sidebands`` sideband orders
   ``h * teeth +- 1 .. sidebands`` of every mesh harmonic also removed.
 
@@ -80,6 +81,7 @@ __all__ = [
     "na4",
     "nb4",
     "regular_signal",
+    "residual_mask",
     "residual_signal",
     "rms",
     "sideband_level_factor",
@@ -209,13 +211,34 @@ def _order_set(
 
 
 @functools.lru_cache(maxsize=64)
+def residual_mask(n_bins: int, *, teeth: int, shaft_harmonics: int = DEFAULT_SHAFT_HARMONICS,
+                  revs: int = 1) -> FloatArray:
+    """0/1 weights over the ``n_bins`` ``rfft`` bins of ``revs`` whole revolutions (bin b is
+    shaft order b/revs) that keep the residual: the mesh harmonics (orders h·teeth, h ≥ 0,
+    so DC too) and every order up to ``shaft_harmonics`` removed; the other bins, also the
+    non-synchronous ones between orders, kept. Read-only (cached).
+
+    Examples
+    --------
+    >>> from common.gear_metrics import residual_mask
+    >>> residual_mask(10, teeth=4, shaft_harmonics=1).tolist()
+    [0.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0]
+    """
+    bins = np.arange(n_bins)
+    removed = (bins % (teeth * revs) == 0) | (bins <= shaft_harmonics * revs)
+    mask: FloatArray = np.where(removed, 0.0, 1.0)
+    mask.setflags(write=False)
+    return mask
+
+
+@functools.lru_cache(maxsize=64)
 def _split_weights(n: int, teeth: int, shaft_harmonics: int, sidebands: int) -> FloatArray:
     """0/1 weights over the ``n // 2 + 1`` one-sided order bins, shape ``(3, n // 2 + 1)``:
     the rows keep the regular, the residual and the difference signal. Read-only (cached)."""
     weights = np.stack(
         [
             _order_set(n, teeth, shaft_harmonics, 0, dc=False),
-            ~_order_set(n, teeth, shaft_harmonics, 0, dc=True),
+            residual_mask(n // 2 + 1, teeth=teeth, shaft_harmonics=shaft_harmonics),
             ~_order_set(n, teeth, shaft_harmonics, sidebands, dc=True),
         ]
     ).astype(np.float64)

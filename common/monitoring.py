@@ -7,9 +7,9 @@ angle × shaft order), the fault location and the indicators the monitor service
 The TFDs (``common.tfd``, eqs 5.3–5.8) run on the latest revolution extended by the lag
 half-window on both sides, circularly within the window of whole revolutions — in steady state
 a revolution repeats, so this removes the edge truncation of the lag — and only the columns
-inside the revolution are kept. The residual
-(mesh harmonics and the lowest orders removed, ``common.fault_detection.residual_mask``) carries a
-tooth fault's ringing. The fault is located (``common.fault_detection.locate``) from the
+inside the revolution are kept. The residual (mesh harmonics and shaft orders 0–3 removed:
+``common.gear_metrics.residual_mask``, the condition indicators' residual too) carries a tooth
+fault's ringing. The fault is located (``common.fault_detection.locate``) from the
 residual's pseudo-WVD time marginal — the local power |z[n]|² of its analytic signal, at
 every sample — and, as a cross-check, from the SWT's energy in the band around the natural
 frequency.
@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from . import fault_detection as fd
 from . import tfd
+from .gear_metrics import residual_mask
 
 FloatArray = NDArray[np.float64]
 Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
@@ -109,7 +110,7 @@ def analyse_revolution(window: FloatArray, *, samples_per_rev: int, teeth: int, 
     spectrum = np.fft.rfft(window)
     whole = periodic_analytic(spectrum, window.size)
     residual = periodic_analytic(
-        spectrum * fd.residual_mask(spectrum.size, teeth=teeth, revs=revs), window.size)
+        spectrum * residual_mask(spectrum.size, teeth=teeth, revs=revs), window.size)
     hop = hop_samples
     # the pseudo-WVD's time marginal is the local power |z[n]|², at every sample
     power = (residual.real**2 + residual.imag**2).reshape(revs, spr).mean(axis=0)
