@@ -416,7 +416,7 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
         f"{med['coef-py'] / med['coef-lib']:.0f}×",
         f"  results agree: max |E_rfft − E_ours| = {deviation['fft']:.1e}, "
         f"|E_python − E_ours| = {deviation['py']:.1e} m/s²; controller node ends in mode "
-        f"{node.mode_for(n_revs)!r}, |C| = "
+        f"{node.policy.mode_for(node.control, n_revs)!r}, |C| = "
         f"{', '.join(f'{abs(v):.0f}' for v in node.control.law.command)} N",
     ]
     return "\n".join(lines)
