@@ -17,7 +17,7 @@ import numpy as np
 
 from common import stiffness
 from common.config import Config, override
-from common.gear_plant import GearPlant
+from common.plant_config import gear_plant
 from common.rk4 import BlockOperator, MeshParameters, RevolutionMaps
 from common.rk4_reference import rk4_reference
 
@@ -39,7 +39,7 @@ def main() -> None:
     revs = 200
 
     def plant_run() -> int:
-        plant = GearPlant(cfg)
+        plant = gear_plant(cfg)
         zero = np.zeros((3, g.samples_per_rev))
         for _ in range(revs * g.samples_per_rev // cfg.plant.block_samples):
             plant.step(zero)

@@ -16,10 +16,10 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-SCENARIOS = ("healthy", "two-harmonic", "cracked", "dalpiaz", "table")
-Scenario = Literal["healthy", "two-harmonic", "cracked", "dalpiaz", "table"]
+from .stiffness import SCENARIOS
+
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
 
 
@@ -150,7 +150,6 @@ class MonitorConfig:
 @dataclass(frozen=True)
 class BusConfig:
     router_endpoint: str = field(default="tcp/127.0.0.1:7447")
-    dashboard_port: int = _num(8080, 1, 65535, "dashboard HTTP port")
 
 
 @dataclass(frozen=True)
@@ -311,7 +310,6 @@ __all__ = [
     "IntegratorConfig",
     "MonitorConfig",
     "PlantConfig",
-    "Scenario",
     "SensorConfig",
     "StiffnessConfig",
     "from_mapping",

@@ -25,7 +25,8 @@ from numpy.typing import NDArray
 
 from . import allocation, closed_forms, harmonic_control, tfd
 from .config import Config, override
-from .simulation import SimResult, order_amplitudes, simulate
+from .plant_config import simulate_config
+from .simulation import SimResult, order_amplitudes
 
 FloatArray = NDArray[np.float64]
 PanelKind = Literal["curve", "spectrum", "image"]
@@ -379,7 +380,7 @@ def _mesh_amplitudes(result: SimResult, cfg: Config, report: str) -> tuple[Numbe
 def figure_6_1(*, revs: int = 10, hop: int = 4) -> list[Figure]:
     cfg = override(Config(), plant={"scenario": "healthy"})
     spr, teeth = cfg.gear.samples_per_rev, cfg.gear.teeth
-    free, ideal = simulate(cfg, revs), simulate(cfg, revs, ideal_control=True)
+    free, ideal = simulate_config(cfg, revs), simulate_config(cfg, revs, ideal_control=True)
     last = _last_rev(free.accel, spr)
     wvd_db, wvd_lin = tfd_image(last, "wvd", hop=hop)
     swt_db, swt_lin = tfd_image(last, "swt", hop=hop)
@@ -420,7 +421,7 @@ def figure_6_2(*, revs: int = 10, hop: int = 4) -> list[Figure]:
     cfg = override(Config(), gear={"alpha": 0.1}, plant={"scenario": "cracked"})
     g, st = cfg.gear, cfg.stiffness
     spr = g.samples_per_rev
-    free, ideal = simulate(cfg, revs), simulate(cfg, revs, ideal_control=True)
+    free, ideal = simulate_config(cfg, revs), simulate_config(cfg, revs, ideal_control=True)
     last = _last_rev(free.accel, spr)
     wvd_db, wvd_lin = tfd_image(last, "wvd", hop=hop)
     swt_db, swt_lin = tfd_image(last, "swt", hop=hop)
@@ -494,7 +495,7 @@ def figure_6_2(*, revs: int = 10, hop: int = 4) -> list[Figure]:
 def figure_6_3(*, revs: int = 10) -> list[Figure]:
     cfg = override(Config(), plant={"scenario": "dalpiaz"})
     g = cfg.gear
-    free = simulate(cfg, revs)
+    free = simulate_config(cfg, revs)
     amp = order_amplitudes(free.accel, g.samples_per_rev)
     dominant = _dominant_order(free)
     natural = cfg.gear.natural_order
@@ -525,7 +526,7 @@ def figure_6_3(*, revs: int = 10) -> list[Figure]:
 def figure_6_4(*, revs: int = 10) -> list[Figure]:
     cfg = override(Config(), plant={"scenario": "two-harmonic"})
     g, st = cfg.gear, cfg.stiffness
-    free, ideal = simulate(cfg, revs), simulate(cfg, revs, ideal_control=True)
+    free, ideal = simulate_config(cfg, revs), simulate_config(cfg, revs, ideal_control=True)
     return [
         Figure("6.4a", "Meshing stiffness k0(1 + α1 cos Nθ + α2 cos 2Nθ), α1 = 0.2, α2 = 0.05",
                _stiffness_panels(free),

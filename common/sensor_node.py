@@ -32,8 +32,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .config import Config
-from .gear_plant import GearPlant
 from .order_tracking import AngleDomain, Mode, order_track
+from .plant_config import gear_plant
 from .recordings import Recording, read_recording
 
 __all__ = [
@@ -142,7 +142,7 @@ class PlantNode:
     """:class:`common.gear_plant.GearPlant` behind the sensor-node interface."""
 
     def __init__(self, cfg: Config) -> None:
-        self._plant = GearPlant(cfg)
+        self._plant = gear_plant(cfg)
         self._cfg = cfg
         self._applied = 0
         self._speed_rpm = cfg.gear.speed_rpm

@@ -55,3 +55,13 @@ def fuse(trig: tuple[FloatArray, FloatArray], sensors: FloatArray, gravity_m_per
     centre_x = (2.0 / 3.0) * np.sum(sensors * sin, axis=0)
     centre_y = (2.0 / 3.0) * np.sum(sensors * cos, axis=0) - gravity_m_per_s2
     return torsional, centre_x, centre_y
+
+
+def mesh_acceleration(samples: FloatArray, *, sensor_radius_m: float, pitch_radius_m: float,
+                      pressure_angle_deg: float) -> FloatArray:
+    """The mesh acceleration x'' (m/s², shape (n,)) from the three readings ``samples``
+    (3, n) m/s²: the torsional part of :func:`fuse` — their mean, in which the centre motion
+    and gravity cancel at every shaft angle — divided by :func:`torsional_gain`."""
+    mesh: FloatArray = samples.mean(axis=0) / torsional_gain(sensor_radius_m, pitch_radius_m,
+                                                             pressure_angle_deg)
+    return mesh

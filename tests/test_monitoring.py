@@ -21,6 +21,7 @@ from common.monitoring import (
     image_db,
     periodic_analytic,
 )
+from services.monitor.service import analysis_options
 
 CFG = Config()
 SPR = CFG.gear.samples_per_rev
@@ -33,7 +34,7 @@ IMAGES = {(KERNEL, "residual"): HOP, (KERNEL, "torsional"): 2 * HOP}
 
 
 def analyse(window: np.ndarray) -> RevolutionAnalysis:
-    return analyse_revolution(window, CFG, images=True)
+    return analyse_revolution(window, images=True, **analysis_options(CFG))
 
 
 def revolution(seed: int) -> np.ndarray:

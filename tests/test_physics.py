@@ -11,7 +11,8 @@ from scipy.integrate import solve_ivp
 
 from common import closed_forms as cf
 from common import stiffness
-from common.config import Config, ConfigError, override
+from common.config import Config, override
+from common.plant_config import simulate_config as simulate
 from common.rk4 import (
     BlockOperator,
     MeshParameters,
@@ -20,7 +21,7 @@ from common.rk4 import (
     node_fractions,
 )
 from common.rk4_reference import rk4_reference
-from common.simulation import order_amplitudes, simulate
+from common.simulation import order_amplitudes
 
 CFG = Config()
 G = CFG.gear
@@ -304,5 +305,5 @@ def test_tabulated_stiffness_reproduces_the_function_it_samples(tmp_path: Path) 
 def test_bad_stiffness_table_is_a_config_error(tmp_path: Path, text: str, message: str) -> None:
     table = tmp_path / "k.txt"
     table.write_text(text)
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ValueError, match=message):
         stiffness.tabulated(table)

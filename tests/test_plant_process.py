@@ -12,7 +12,7 @@ from common import keys
 from common.bus import Inbox
 from common.config import Config, override
 from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode
-from common.simulation import simulate
+from common.plant_config import simulate_config as simulate
 from tests.conftest import Spawn
 
 

@@ -20,8 +20,8 @@ from common import keys
 from common.bus import Bus, Inbox, QueryInbox, ZenohBus
 from common.config import Config
 from common.drive_schedule import DriveSchedule
-from common.gear_plant import GearPlant
 from common.messages import ActuatorDrive, SampleBlock, SensorInfo, tangential_channels
+from common.plant_config import gear_plant
 
 log = logging.getLogger("meshguard.plant")
 
@@ -42,7 +42,7 @@ class PlantNode:
 
     def __init__(self, cfg: Config, bus: Bus, opts: PlantOptions) -> None:
         self.cfg, self.bus, self.opts = cfg, bus, opts
-        self.plant = GearPlant(cfg)
+        self.plant = gear_plant(cfg)
         self.spr = cfg.gear.samples_per_rev
         self.schedule = DriveSchedule(self.spr)
         self.drives = Inbox("plant")
