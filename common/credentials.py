@@ -61,6 +61,7 @@ CA_KEY_FILE = "ca-key.pem"
 ROUTER_CERT_FILE = "router-cert.pem"
 ROUTER_KEY_FILE = "router-key.pem"
 DEFAULT_DIRECTORY = Path("var/meshguard/credentials")
+RUN_MARKER = "made-by-meshguard-up"
 DIRECTORY_ENV = "MESHGUARD_CREDENTIALS"
 CERT_DAYS = 825
 _HINT = "make a set with `meshguard credentials init DIR`"
@@ -289,3 +290,17 @@ def init(directory: Path, *, tls: bool = False, hosts: Sequence[str] = ("localho
     _write_secret(directory / USERS_FILE, "".join(users))
     made.append(directory / USERS_FILE)
     return made
+
+
+def init_for_run(directory: Path) -> list[Path]:
+    """A fresh set for one ``meshguard up`` run in ``directory``, replacing the previous run's.
+    A set that ``up`` did not make (no ``made-by-meshguard-up`` marker: a deployment's, from
+    ``meshguard credentials init``) is never replaced: CredentialsError."""
+    directory = Path(directory)
+    marker = directory / RUN_MARKER
+    if (directory / "viewer.json").exists() and not marker.exists():
+        raise CredentialsError(f"{directory} holds a credential set that `meshguard up` did not "
+                               f"make; give up another directory")
+    made = init(directory, force=True)
+    _write_secret(marker, "this set is replaced by the next `meshguard up`\n")
+    return [*made, marker]

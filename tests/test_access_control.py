@@ -373,6 +373,20 @@ def test_init_makes_private_fresh_sets(tmp_path: Path) -> None:
         credentials.init(first)
 
 
+def test_a_run_set_replaces_only_a_run_set(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    credentials.init_for_run(run)
+    first = credentials.load_identity(run, "allocator").password
+    credentials.init_for_run(run)  # the next run: a fresh set
+    assert credentials.load_identity(run, "allocator").password != first
+    deployed = tmp_path / "deployed"
+    credentials.init(deployed)
+    kept = (deployed / "allocator.json").read_text()
+    with pytest.raises(CredentialsError, match="did not make"):
+        credentials.init_for_run(deployed)
+    assert (deployed / "allocator.json").read_text() == kept
+
+
 def meshguard(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
