@@ -119,3 +119,14 @@ def test_a_repeated_block_does_not_emit_its_revolution_twice() -> None:
     blocks = [(0, x[:, :SPR]), (0, x[:, :SPR]), (16, x[:, 16:SPR]), (SPR, x[:, SPR:])]
     assert feed_all(state, blocks) == [0, 1]
     assert state.partial == {} and state.dropped == 0
+
+
+def test_a_block_longer_than_two_revolutions_emits_each_of_them() -> None:
+    x = signal(4 * SPR)
+    state = AssemblerState(SPR)
+    first = SPR // 2  # starts mid-revolution 0, ends mid-revolution 3
+    revs = feed(state, first, 2 * np.pi * first / SPR, x[:, first:first + 3 * SPR])
+    assert [r.rev for r in revs] == [1, 2]
+    for r in revs:
+        np.testing.assert_array_equal(r.samples, x[:, r.rev * SPR:(r.rev + 1) * SPR])
+    assert sorted(state.partial) == [3]  # revolution 0 is given up once 1 completes
