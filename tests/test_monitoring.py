@@ -88,5 +88,7 @@ def test_image_db_averages_rows_and_clips_at_the_floor() -> None:
     db = image_db(tfr, n_orders=3, floor_db=-30.0)
     np.testing.assert_allclose(db, [[0.0, -30.0, -30.0], [-30.0, -10.0, -30.0],
                                     [-30.0, -30.0, -30.0]], atol=1e-12)
+    # in dB re the peak: the image's scale (here m²/s⁴ of tiny vibrations) does not matter
+    np.testing.assert_allclose(image_db(1e-6 * tfr, n_orders=3, floor_db=-30.0), db, atol=1e-9)
     assert np.all(image_db(np.zeros((4, 2)), n_orders=2) == -60.0)  # the default floor
     assert image_db(np.zeros((4, 2)), n_orders=2).shape == (2, 2)
