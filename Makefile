@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test check lint typecheck bench clean
+.PHONY: demo test check lint typecheck bench clean browser-deps
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -22,7 +22,11 @@ typecheck: $(STAMP)
 
 check: lint typecheck
 
-test: check
+# the dashboard's browser test needs Debian's chromium + chromium-driver (promtool optional)
+browser-deps:
+	bash scripts/ensure-chromium.sh
+
+test: check browser-deps
 	$(VENV)/bin/pytest
 
 # tftb (the TFD baseline) needs numpy < 2, so the TFD bench gets a venv of its own

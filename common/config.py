@@ -151,6 +151,7 @@ class MonitorConfig:
 class BusConfig:
     router_endpoint: str = field(default="tcp/127.0.0.1:7447")
     dashboard_port: int = _num(8080, 1, 65535, "dashboard HTTP port")
+    exporter_port: int = _num(9464, 1, 65535, "Prometheus exporter HTTP port")
 
 
 @dataclass(frozen=True)

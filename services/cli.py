@@ -117,6 +117,16 @@ def build_parser() -> argparse.ArgumentParser:
         _common(svc)
         if name == "controller":
             _control_options(svc)
+    for name, text, port in (
+            ("dashboard", "the live web dashboard of every rig (read-only: subscribes, "
+                          "publishes nothing); open http://localhost:PORT/", 8080),
+            ("exporter", "Prometheus metrics of every rig at http://localhost:PORT/metrics "
+                         "(read-only)", 9464)):
+        svc = services.add_parser(name, help=text, description=text)
+        _common(svc, rig_help="rig shown first ([a-z0-9-]+); every rig is watched")
+        svc.add_argument("--port", type=int, help=f"HTTP port (config bus.{name}_port: {port})")
+        svc.add_argument("--address", default="127.0.0.1",
+                         help="address to listen on (127.0.0.1; 0.0.0.0 for every interface)")
 
     up = sub.add_parser(
         "up", help="start a router and every service as child processes",
@@ -267,6 +277,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         from services.monitor.service import run as run_monitor
 
         return _with_stop(lambda stop: run_monitor(cfg, stop))
+    if args.service in ("dashboard", "exporter"):
+        import importlib
+
+        if args.port is not None:
+            cfg = config_mod.override(cfg, bus={f"{args.service}_port": args.port})
+        web = importlib.import_module(f"services.{args.service}.service")
+        return _with_stop(lambda stop: web.run(cfg, stop, address=args.address))
     raise ConfigError(f"unknown service {args.service!r}")  # pragma: no cover - argparse
 
 

@@ -1,0 +1,192 @@
+"""Read-only bus feed into :class:`common.rig_view.RigView`\\ s: subscribe, query, liveliness.
+
+A :class:`RigFeed` publishes nothing (a read-only identity suffices): it subscribes to the
+chosen topics of every rig matched by its selector, to the rigs' liveliness tokens, and queries
+each rig's alert history (when the rig is first seen and whenever a monitor comes up) and its
+``sensor/info`` (whenever a sensor node comes up). Zenoh callbacks only copy into bounded
+inboxes; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
+
+It never falls behind the bus: alerts are always taken whole, everything else within a time
+budget per pump, and what is left over is discarded and counted in :attr:`RigFeed.dropped`
+(with what the inboxes overflowed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import queue
+import time
+from collections.abc import Callable, Iterable
+
+import zenoh
+
+from . import keys
+from .bus import Inbox, Received
+from .messages import (
+    ActuatorDrive,
+    Alert,
+    AllocatorState,
+    ControllerState,
+    Message,
+    Metrics,
+    SampleBlock,
+    SensorInfo,
+    TfdFrame,
+)
+from .rig_view import RigView
+
+TOPIC_TYPES: dict[str, tuple[type[Message], ...]] = {
+    keys.SENSOR_ACCEL: (SampleBlock,),
+    keys.ACTUATOR_DRIVE: (ActuatorDrive,),
+    keys.CONTROL_STATE: (ControllerState, AllocatorState),
+    keys.MONITOR_ALERTS: (Alert,),
+    keys.MONITOR_METRICS: (Metrics,),
+    keys.MONITOR_TFD: (TfdFrame,),
+}
+SENSOR_NODES = ("plant", "daq")
+QUERY_TIMEOUT_S = 5.0
+
+
+def history_selector(rig: str) -> str:
+    """The alert-history query of ``rig`` (or ``*``); ``/**`` matches the queryable whether its
+    replies come on its own key or on keys below it."""
+    return f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}/**"
+
+
+class RigFeed:
+    """Feeds a :class:`RigView` per rig from ``session`` (see the module docstring)."""
+
+    stream_limit = 1 << 16  # stream items looked at per pump (the rest wait for the next)
+
+    def __init__(self, session: zenoh.Session, service: str, *, rig: str = "*",
+                 topics: Iterable[str] = tuple(TOPIC_TYPES),
+                 new_view: Callable[[str], RigView], maxsize: int = 4096) -> None:
+        self.session = session
+        self.rig = keys.check_rig(rig)
+        self.new_view = new_view
+        self.views: dict[str, RigView] = {}
+        self.alerts = Inbox(f"{service}-alerts", maxsize)
+        self.replies = Inbox(f"{service}-replies", maxsize)
+        self.stream = Inbox(service, maxsize)
+        self._alive: queue.Queue[tuple[str, bool]] = queue.Queue(maxsize)
+        self.dropped = 0  # messages discarded by the time budget
+        self.on_alert: Callable[[Alert, bool], None] | None = None  # (alert, live) per new id
+        self._entities: list[object] = []
+        for topic in topics:
+            inbox = self.alerts if topic == keys.MONITOR_ALERTS else self.stream
+            self._entities.append(
+                session.declare_subscriber(keys.topic(self.rig, topic), inbox.callback))
+        self._entities.append(session.liveliness().declare_subscriber(
+            keys.alive(self.rig, "*"), self._on_token, history=True))
+        self._query(history_selector(self.rig))
+
+    # -- zenoh callbacks (copy only) --------------------------------------------------------
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        try:
+            self._alive.put_nowait((str(sample.key_expr),
+                                    sample.kind == zenoh.SampleKind.PUT))
+        except queue.Full:
+            self.stream.overflow += 1
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self.replies.callback(reply.ok)
+
+    def _query(self, selector: str) -> None:
+        self.session.get(selector, self._on_reply, timeout=QUERY_TIMEOUT_S)
+
+    # -- the consumer's thread --------------------------------------------------------------
+    @property
+    def overflow(self) -> int:
+        return self.alerts.overflow + self.replies.overflow + self.stream.overflow
+
+    @property
+    def lost(self) -> int:
+        """Messages lost: overflowed, discarded by the budget, or missing by ``seq``."""
+        return (self.overflow + self.dropped + self.alerts.seq.gaps + self.stream.seq.gaps)
+
+    @property
+    def rejected(self) -> int:
+        return sum(i.rejects.total for i in (self.alerts, self.replies, self.stream))
+
+    def view(self, rig: str) -> RigView:
+        """The view of ``rig``, created (and its history queried) on first sight."""
+        found = self.views.get(rig)
+        if found is None:
+            found = self.views[rig] = self.new_view(rig)
+            self._query(history_selector(rig))
+        return found
+
+    def pump(self, budget_s: float) -> None:
+        """Apply what arrived: liveliness and alerts whole, the rest within ``budget_s``."""
+        deadline = time.monotonic() + budget_s
+        while True:
+            try:
+                key, present = self._alive.get_nowait()
+            except queue.Empty:
+                break
+            self._token(key, present)
+        for item in self.replies.drain():
+            msg = self._decode_reply(item)
+            if msg is not None:
+                self._apply(item.key, msg, live=False)
+        for item in self.alerts.drain():
+            msg = self.alerts.decode(item, Alert)
+            if msg is not None:
+                self._apply(item.key, msg, live=True)
+        for item in itertools.islice(self.stream.drain(), self.stream_limit):
+            if time.monotonic() > deadline:
+                self.dropped += 1
+                continue
+            msg = self.stream.decode_one_of(item, self._types(item.key))
+            if msg is not None:
+                self._apply(item.key, msg, live=True)
+
+    def _decode_reply(self, item: Received) -> Message | None:
+        # replies carry the stored messages' own seq: no sequence check across them
+        cls = SensorInfo if item.key.endswith(keys.SENSOR_INFO) else Alert
+        return self.replies.decode(item, cls, check_seq=False)
+
+    def _types(self, key: str) -> tuple[type[Message], ...]:
+        try:
+            _, topic = keys.parse(key)
+        except ValueError:
+            return ()
+        return TOPIC_TYPES.get(topic, ())
+
+    def _apply(self, key: str, msg: Message, *, live: bool) -> None:
+        try:
+            rig, _ = keys.parse(key)
+        except ValueError:
+            rig = ""
+        inbox = self.stream if live else self.replies
+        if rig != msg.rig:
+            inbox.rejects.add("rig", f"{key}: body rig {msg.rig!r} is not the key's")
+            return
+        view = self.view(rig)
+        if isinstance(msg, Alert):
+            if view.alerts.add(msg) and self.on_alert is not None:
+                self.on_alert(msg, live)
+            return
+        view.apply(msg)
+
+    def _token(self, key: str, present: bool) -> None:
+        try:
+            rig, service, pid = keys.parse_alive(key)
+        except ValueError:
+            return
+        view = self.view(rig)
+        view.alive(service, pid, present)
+        if present and service == "monitor":
+            self._query(history_selector(rig))
+        if present and service in SENSOR_NODES:
+            self._query(keys.topic(rig, keys.SENSOR_INFO))
+
+    def close(self) -> None:
+        for entity in reversed(self._entities):
+            undeclare = getattr(entity, "undeclare", None)
+            if undeclare is not None:
+                with contextlib.suppress(zenoh.ZError):  # gone with a lost router
+                    undeclare()
+        self._entities.clear()
