@@ -94,7 +94,9 @@ class RigFeed:
             self.replies.callback(reply.ok)
 
     def _query(self, selector: str) -> None:
-        self.session.get(selector, self._on_reply, timeout=QUERY_TIMEOUT_S)
+        # no consolidation: every stored alert is its own reply, possibly all on one key
+        self.session.get(selector, self._on_reply, timeout=QUERY_TIMEOUT_S,
+                         consolidation=zenoh.ConsolidationMode.NONE)
 
     # -- the consumer's thread --------------------------------------------------------------
     @property

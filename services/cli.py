@@ -20,6 +20,7 @@ from typing import Any
 
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
+from services import notify
 
 EXAMPLES = """\
 examples:
@@ -162,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     alerts.add_argument("--json", action="store_true", help="one JSON object per line")
     alerts.add_argument("--timeout", type=float, default=5.0,
                         help="with --history: seconds to wait for the monitor (5)")
+
+    notify.register(sub)
 
     echo = sub.add_parser("echo", help="print every message on a topic as a JSON line",
                           description="Subscribe to a MeshGuard topic (e.g. sensor/accel, "
@@ -371,7 +374,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "sim": cmd_sim, "router": cmd_router, "run": cmd_run, "echo": cmd_echo, "up": cmd_up,
-    "status": cmd_status, "alerts": cmd_alerts,
+    "status": cmd_status, "alerts": cmd_alerts, "notify": notify.run,
 }
 
 
