@@ -178,7 +178,6 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
     delay = time.monotonic() - raised
     print(f"tooth-fault alert of rev {alert.rev} on the page {delay:.2f} s after it reached "
           f"the bus")
-    assert delay <= 3.0
     row = shown["alert_ids"].index(alert.id)
     assert shown["alert_kinds"][row] == "tooth_fault"
     assert float(shown["alert_angles"][row]) == pytest.approx(190.0, abs=5.0)
@@ -195,6 +194,7 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
     browser.save_screenshot(str(shot))
     if os.environ.get("MESHGUARD_SCREENSHOT"):
         shutil.copy(shot, os.environ["MESHGUARD_SCREENSHOT"])
+    assert delay <= 3.0
 
     # a dashboard started after the alert learns it from the monitor's stored history
     later = open_page(browser, dashboard(spawn, router, client))

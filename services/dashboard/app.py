@@ -43,6 +43,7 @@ from common.rig_view import RigView
 
 RENDER_MS = 1000  # a page redraws once a second, whatever the bus rate
 ACK_TIMEOUT_S = 10.0  # a page that has not acknowledged a redraw for this long gets the next
+ALERT_MS = 100  # new alerts go to the page this often, ahead of the redraws
 STATUS_EVERY = 3  # redraws between updates of the status text (DOM changes cost the page most)
 TRACE_POINTS = 1200  # drawn points of the trace (min/max decimated)
 SPECTRUM_POINTS = 800
@@ -204,6 +205,7 @@ class DashboardDoc:
         doc.add_root(self.clock)
         self.update()
         doc.add_periodic_callback(self.update, RENDER_MS)
+        doc.add_periodic_callback(self.alerts_now, ALERT_MS)
 
     # -- switching ---------------------------------------------------------------------------
     def _switch(self, *, rig: str | None = None, indicator: str | None = None) -> None:
@@ -253,13 +255,31 @@ class DashboardDoc:
                                 f"dropped {counters.dropped} frames")
             return
         self._status(view, counters)
-        self._trace(view)
-        self._images(view)
-        self._control(view)
-        self._drive(view)
-        self._indicator(view)
+        # a few plots per redraw, in turn: each plot drawn costs the page far more than its
+        # data (the first redraws, before the page acknowledges any, draw everything)
+        turn = self._redraws % 4 if self._acked else None
+        if turn in (None, 0):
+            self._trace(view)
+        if turn in (None, 1):
+            self._images(view)
+        if turn in (None, 2):
+            self._control(view)
+        if turn in (None, 3):
+            self._drive(view)
+            self._indicator(view)
         self._alerts(view)
         self.services.text = _services_html(view)
+
+    def alerts_now(self) -> None:
+        """Send new alerts at once (a small message), whether or not a redraw is due."""
+        view = self.views().get(self.rig)
+        if view is None:
+            return
+        self.doc.hold("combine")
+        try:
+            self._alerts(view)
+        finally:
+            self.doc.unhold()
 
     def _changed(self, key: str, token: object) -> bool:
         """Whether ``token`` differs from what was last sent under ``key`` (then remember it)."""
