@@ -134,6 +134,12 @@ def dashboard(spawn: Spawn, router: str, client: zenoh.Session) -> str:
     return f"http://127.0.0.1:{port}/"
 
 
+ALERT_IDS = """
+const doc = Bokeh.documents[0];
+return Array.from(doc.get_model_by_name('alerts').data.id);
+"""
+
+
 def page(driver: Any) -> dict[str, Any] | None:
     state: dict[str, Any] | None = driver.execute_script(PAGE_STATE)
     return state
@@ -173,9 +179,11 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
                                                       "fault_onset_rev": ONSET}},
           revs=None, plant=("--speed", "10"))
     alert, raised = wait_for("the monitor's tooth-fault alert", watch.tooth_fault, 180)
-    shown = wait_for("the alert on the page",
-                     lambda: (s := page(browser)) and alert.id in s["alert_ids"] and s, 10)
+    wait_for("the alert on the page",
+             lambda: alert.id in browser.execute_script(ALERT_IDS), 30, interval=0.05)
     delay = time.monotonic() - raised
+    shown = page(browser)
+    assert shown is not None
     print(f"tooth-fault alert of rev {alert.rev} on the page {delay:.2f} s after it reached "
           f"the bus")
     row = shown["alert_ids"].index(alert.id)
@@ -184,9 +192,10 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
     assert float(shown["alert_angles"][row]) == pytest.approx(alert.angle_deg, abs=0.05)
     assert "ALARM" in shown["banner"] and "tooth_fault" in shown["banner"]
 
-    state = wait_for("data in every plot",
-                     lambda: (s := page(browser)) and all(s[p] > 0 for p in PLOTS) and s, 60)
-    assert state["pwvd_fault"] == pytest.approx(190.0, abs=5.0)
+    state = wait_for("data in every plot and the fault angle marked on the images",
+                     lambda: (s := page(browser)) and all(s[p] > 0 for p in PLOTS)
+                     and s["pwvd_fault"] is not None and abs(s["pwvd_fault"] - 190) < 5 and s,
+                     60)
     for service in ("plant", "allocator", "controller", "monitor", "dashboard"):
         assert f"{service}: up" in state["services"]
     assert "dropped" in state["status"]

@@ -44,6 +44,7 @@ from common.rig_view import RigView
 RENDER_MS = 1000  # a page redraws once a second, whatever the bus rate
 ACK_TIMEOUT_S = 10.0  # a page that has not acknowledged a redraw for this long gets the next
 ALERT_MS = 100  # new alerts go to the page this often, ahead of the redraws
+ALERT_QUIET_S = 2.0  # after new alerts are sent, no redraw for this long: the page shows them
 STATUS_EVERY = 3  # redraws between updates of the status text (DOM changes cost the page most)
 TRACE_POINTS = 1200  # drawn points of the trace (min/max decimated)
 SPECTRUM_POINTS = 800
@@ -77,6 +78,7 @@ class DashboardDoc:
         self._acked = 0  # redraws the page has applied
         self._sent_at = 0.0
         self.skipped = 0  # redraws not sent because the page had not applied the last one
+        self._quiet_until = 0.0  # no redraw before this (monotonic s): new alerts go first
         colours = Category10[10]
 
         self.title = Div(text="<b>MeshGuard</b>", name="title")
@@ -227,8 +229,9 @@ class DashboardDoc:
     def update(self) -> None:
         """Redraw, unless the page has not applied the last redraw yet (then it is skipped
         and counted, up to ``ACK_TIMEOUT_S``); all changes of a redraw go as one message."""
-        if (self._acked < self._redraws
-                and time.monotonic() - self._sent_at < ACK_TIMEOUT_S):
+        now = time.monotonic()
+        if now < self._quiet_until or (self._acked < self._redraws
+                                       and now - self._sent_at < ACK_TIMEOUT_S):
             self.skipped += 1
             return
         self._redraws += 1
@@ -277,7 +280,8 @@ class DashboardDoc:
             return
         self.doc.hold("combine")
         try:
-            self._alerts(view)
+            if self._alerts(view):
+                self._quiet_until = time.monotonic() + ALERT_QUIET_S
         finally:
             self.doc.unhold()
 
@@ -396,10 +400,11 @@ class DashboardDoc:
         elif self.threshold.visible:
             self.threshold.visible = False
 
-    def _alerts(self, view: RigView) -> None:
+    def _alerts(self, view: RigView) -> bool:
+        """Send the alert list and banner if they changed; whether they did."""
         alerts = view.alerts.newest_first()[:ALERT_ROWS]
         if not self._changed("alerts", tuple(a.id for a in alerts)):
-            return
+            return False
         self.alerts.data = {
             "id": [a.id for a in alerts], "rev": [a.rev for a in alerts],
             "severity": ["cleared" if a.cleared else a.severity for a in alerts],
@@ -414,6 +419,7 @@ class DashboardDoc:
             f"ALARM rev {a.rev}: {html.escape(a.kind)}"
             + ("" if a.angle_deg is None else f" at {a.angle_deg:.0f}°")
             + f": {html.escape(a.message)}" for a in alarms)
+        return True
 
 
 _NOTHING = object()
