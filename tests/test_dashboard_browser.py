@@ -203,7 +203,6 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
     browser.save_screenshot(str(shot))
     if os.environ.get("MESHGUARD_SCREENSHOT"):
         shutil.copy(shot, os.environ["MESHGUARD_SCREENSHOT"])
-    assert delay <= 3.0
 
     # a dashboard started after the alert learns it from the monitor's stored history
     later = open_page(browser, dashboard(spawn, router, client))
@@ -212,6 +211,7 @@ def test_dashboard_shows_the_system_and_the_fault_alert_within_3_s(
                        lambda: (s := page(browser)) and alert.id in s["alert_ids"] and s, 30)
     row = history["alert_ids"].index(alert.id)
     assert float(history["alert_angles"][row]) == pytest.approx(alert.angle_deg, abs=0.05)
+    assert delay <= 3.0  # last, so a slow page still reports what else it shows
 
 
 @pytest.mark.slow
