@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test check lint typecheck imports bench mutation clean
+.PHONY: demo test check lint typecheck imports bench mutation clean browser-deps
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -26,7 +26,11 @@ imports: $(STAMP)
 
 check: lint typecheck imports
 
-test: check
+# the dashboard's browser test needs Debian's chromium + chromium-driver (promtool optional)
+browser-deps:
+	bash scripts/ensure-chromium.sh
+
+test: check browser-deps
 	$(VENV)/bin/pytest
 
 # tftb (the TFD baseline) needs numpy < 2, so the TFD bench gets a venv of its own

@@ -28,7 +28,7 @@ from typing import Any, TypeAlias
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
 from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
-from services import credentials_cmd, figures, router
+from services import credentials_cmd, figures, notify, router
 
 EXAMPLES = """\
 examples:
@@ -124,6 +124,17 @@ def _add_run(sub: Subparsers) -> None:
         if name == "controller":
             _control_options(svc)
         svc.set_defaults(handler=RUN_SERVICE[name])
+    for name, text, port in (
+            ("dashboard", "the live web dashboard of every rig (read-only: subscribes, "
+                          "publishes nothing); open http://localhost:PORT/", 8080),
+            ("exporter", "Prometheus metrics of every rig at http://localhost:PORT/metrics "
+                         "(read-only)", 9464)):
+        svc = services.add_parser(name, help=text, description=text)
+        _common(svc, rig_help="rig shown first ([a-z0-9-]+); every rig is watched")
+        svc.add_argument("--port", type=int, help=f"HTTP port (config bus.{name}_port: {port})")
+        svc.add_argument("--address", default="127.0.0.1",
+                         help="address to listen on (127.0.0.1; 0.0.0.0 for every interface)")
+        svc.set_defaults(handler=run_web)
 
 
 def _add_up(sub: Subparsers) -> None:
@@ -313,6 +324,21 @@ def _run_service(name: str, run_service: Callable[[Config, Any], int],
     return serve(name, cfg.bus.router_endpoint, lambda stop: run_service(cfg, stop))
 
 
+def run_web(args: argparse.Namespace) -> int:
+    """``meshguard run dashboard|exporter``: a read-only web service of every rig."""
+    import importlib
+
+    from services.runtime import serve, setup_logging
+
+    cfg = load_config(args)
+    if args.port is not None:
+        cfg = config_mod.override(cfg, bus={f"{args.service}_port": args.port})
+    setup_logging(args.service)
+    web = importlib.import_module(f"services.{args.service}.service")
+    return serve(args.service, cfg.bus.router_endpoint,
+                 lambda stop: web.run(cfg, stop, address=args.address))
+
+
 RUN_SERVICE: dict[str, Handler] = {
     "allocator": run_allocator, "controller": run_controller, "monitor": run_monitor}
 
@@ -402,7 +428,7 @@ def cmd_alerts(args: argparse.Namespace) -> int:
 # its own ``register(sub)`` here.
 COMMANDS: list[Callable[[Subparsers], None]] = [
     _add_sim, router.register, credentials_cmd.register, _add_run, _add_up, _add_status,
-    _add_alerts, _add_echo, figures.register,
+    _add_alerts, _add_echo, notify.register, figures.register,
 ]
 
 
