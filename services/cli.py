@@ -163,6 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
     echo.add_argument("--timeout", type=float, metavar="S",
                       help="give up after S seconds (exit 1 if --count not reached)")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
+
+    from services import export, record
+
+    record.register(sub)
+    export.register(sub)
     return parser
 
 
@@ -361,7 +366,8 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        handler = getattr(args, "handler", None) or COMMANDS[args.command]
+        return int(handler(args))
     except ConfigError as exc:
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
         return 2
