@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -256,7 +256,8 @@ def window_indicators(window: ArrayLike, *, channels: Sequence[str], teeth: int,
 
 
 def learn_baseline(revolutions: ArrayLike, *, channels: Sequence[str], teeth: int,
-                   tsa_revs: int = 10, revs: int | None = None) -> Baseline:
+                   tsa_revs: int = 10, revs: int | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> Baseline:
     """Learn a baseline from healthy angle-domain revolutions (``meshguard baseline learn``).
 
     Parameters
@@ -271,6 +272,9 @@ def learn_baseline(revolutions: ArrayLike, *, channels: Sequence[str], teeth: in
         Revolutions per TSA (``K``).
     revs : int, optional
         Learn from the first ``revs`` revolutions only; default all.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each TSA's indicators (two passes over
+        every channel: ``total = 2 C W`` for ``W`` TSAs), e.g. to drive a progress bar.
 
     Returns
     -------
@@ -293,16 +297,28 @@ def learn_baseline(revolutions: ArrayLike, *, channels: Sequence[str], teeth: in
                             f"{tsa_revs + MIN_LEARNING_TSAS - 1} revolutions or more)")
     spr = arr.shape[2]
     tsas = np.stack([arr[:, i:i + tsa_revs].mean(axis=1) for i in range(windows)], axis=1)
+    total, done = 2 * len(channels) * windows, 0
+
+    def step() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
     reference: dict[str, IndicatorState] = {}
     for row, channel in enumerate(channels):  # pass 1: the NA4/NB4 history
         state = IndicatorState()
         for tsa in tsas[row]:
             _, state = condition_indicators(tsa, teeth=teeth, samples_per_rev=spr, state=state)
+            step()
         reference[channel] = state
     indicators: dict[str, dict[str, IndicatorBaseline]] = {}
     for row, channel in enumerate(channels):  # pass 2: every value with the final reference
-        values = [condition_indicators(tsa, teeth=teeth, samples_per_rev=spr,
-                                       state=reference[channel])[0] for tsa in tsas[row]]
+        values = []
+        for tsa in tsas[row]:
+            values.append(condition_indicators(tsa, teeth=teeth, samples_per_rev=spr,
+                                               state=reference[channel])[0])
+            step()
         indicators[channel] = {}
         for name in INDICATORS:
             v = np.array([x[name] for x in values])

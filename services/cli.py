@@ -164,10 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="give up after S seconds (exit 1 if --count not reached)")
     echo.add_argument("--full", action="store_true", help="print arrays in full")
 
-    from services import export, record
+    from services import baseline_cmd, export, record
 
     record.register(sub)
     export.register(sub)
+    baseline_cmd.register(sub)
     return parser
 
 
