@@ -1,7 +1,8 @@
 """Readers for recorded vibration signals: CSV (optionally gzip), WAV and LabVIEW TDMS.
 
 A source is a string ``SCHEME:PATH`` -- ``csv:run.csv.gz``, ``wav:run.wav``,
-``tdms:run.tdms`` -- and :func:`read_recording` returns a :class:`Recording`: samples as a
+``tdms:run.tdms``, ``mcap:run.mcap`` (a ``meshguard record`` file's sensor stream) --
+and :func:`read_recording` returns a :class:`Recording`: samples as a
 ``(C, N)`` float64 array (one row per channel), the sample rate in Hz, the channel names and
 their units where the file states them. The options are those of ``meshguard run daq``:
 ``fs_hz`` (``--fs-hz``), ``channels`` (``--channels a1,a3``), ``scale`` (``--scale``),
@@ -77,8 +78,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-Scheme = Literal["csv", "wav", "tdms"]
-SCHEMES: tuple[Scheme, ...] = ("csv", "wav", "tdms")
+Scheme = Literal["csv", "wav", "tdms", "mcap"]
+SCHEMES: tuple[Scheme, ...] = ("csv", "wav", "tdms", "mcap")
 _GZIP_MAGIC = b"\x1f\x8b"
 _DELIMITERS = ",;\t "
 
@@ -173,6 +174,23 @@ def _split_source(source: str) -> tuple[Scheme, Path]:
     if not file.is_file():
         raise SourceError(f"source {source!r}: no such file {str(file)!r}")
     return scheme, file
+
+
+# --------------------------------------------------------------------------------------
+# MCAP (a meshguard record run file)
+# --------------------------------------------------------------------------------------
+def _read_mcap(path: Path) -> tuple[FloatArray, tuple[str, ...], float]:
+    """The sensor stream of a run file: rows ``s0``, ``s1``, ...; already in the angle
+    domain (replay with ``--order-tracking none``). A gap is an error, not a shift."""
+    from .run_file import RunFileError, sample_stream
+
+    try:
+        data, fs_hz = sample_stream(path)
+    except RunFileError as exc:
+        raise FormatError(str(exc)) from None
+    if data.shape[1] == 0:
+        raise EmptyRecordingError(f"{path}: the run file holds no sensor/accel blocks")
+    return data, tuple(f"s{i}" for i in range(data.shape[0])), fs_hz
 
 
 # --------------------------------------------------------------------------------------
@@ -470,6 +488,8 @@ def read_recording(
         data, names = _read_csv(path, delimiter=delimiter, header=header)
     elif scheme == "wav":
         data, names, file_rate = _read_wav(path)
+    elif scheme == "mcap":
+        data, names, file_rate = _read_mcap(path)
     else:
         data, names, units, file_rate = _read_tdms(path)
     if file_rate is not None and fs_hz is not None and not math.isclose(

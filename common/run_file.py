@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from .messages import Message, SampleBlock
+import numpy as np
+from numpy.typing import NDArray
+
+from .messages import Message, MessageError, SampleBlock, decode
 
 __all__ = [
     "GAPS_CHANNEL",
@@ -33,6 +36,7 @@ __all__ = [
     "RunFileError",
     "RunMessage",
     "read_run",
+    "sample_stream",
 ]
 
 MESSAGE_ENCODING = "msgpack"
@@ -131,3 +135,34 @@ def read_run(path: str | Path) -> Iterator[RunMessage]:
         except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
             raise RunFileError(f"{path}: not a complete MCAP file ({type(exc).__name__}: "
                                f"{exc}); was the recorder killed before it stopped?") from None
+
+
+def sample_stream(path: str | Path, *, topic: str = "sensor/accel"
+                  ) -> tuple[NDArray[np.float64], float]:
+    """The recorded sample blocks of ``meshguard/<rig>/<topic>`` concatenated, (C, N), and
+    their ``fs_hz``, from the first whole revolution (so sample 0 is at shaft angle 0 mod
+    2π). :class:`RunFileError` on a gap in the sample index, more than one rig, or
+    blocks that disagree in rows or rate -- never a silent shift."""
+    blocks: list[SampleBlock] = []
+    keys: set[str] = set()
+    for m in read_run(path):
+        if m.key.count("/") < 2 or m.key.split("/", 2)[2] != topic:
+            continue
+        try:
+            block = decode(m.data, SampleBlock)
+        except MessageError:
+            continue  # recorded as received; not part of the stream
+        if blocks and block.first_index != blocks[-1].first_index + blocks[-1].n:
+            raise RunFileError(f"{path}: {m.key} jumps from sample "
+                               f"{blocks[-1].first_index + blocks[-1].n} to "
+                               f"{block.first_index} (a recorded gap): cut the replay there")
+        keys.add(m.key)
+        blocks.append(block)
+    if len(keys) > 1:
+        raise RunFileError(f"{path}: {topic} of several rigs ({', '.join(sorted(keys))})")
+    if not blocks:
+        return np.zeros((0, 0)), 1.0
+    if len({(b.samples.shape[0], b.fs_hz, b.samples_per_rev) for b in blocks}) > 1:
+        raise RunFileError(f"{path}: the blocks disagree in rows, fs_hz or samples_per_rev")
+    skip = -blocks[0].first_index % blocks[0].samples_per_rev  # start at a revolution
+    return np.concatenate([b.samples for b in blocks], axis=1)[:, skip:], blocks[0].fs_hz

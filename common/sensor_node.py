@@ -282,6 +282,31 @@ def open_replay(
             gains.append(1.0)  # the tacho is read unscaled
     rec = read_recording(source, fs_hz=fs_hz, channels=wanted, scale=gains, start_s=start_s,
                          end_s=end_s)
+    if source.startswith("mcap:") and tracking.mode == "none":
+        domain = _already_angle_domain(rec, samples_per_rev)
+    else:
+        domain = _track(rec, tracking, samples_per_rev)
+    sensitivity = np.broadcast_to(np.asarray(1.0 if gains is None else gains, np.float64),
+                                  (len(rec.channels),))
+    tacho_row = _row(rec, tacho) if tracking.mode == "tacho" and tacho is not None else None
+    infos = [ChannelInfo(rec.channels[i], mounting, 0.0, rec.units[i], float(sensitivity[i]))
+             for i in range(len(rec.channels)) if i != tacho_row]
+    return ReplayNode(domain, infos, source=source, block_samples=block_samples, loop=loop)
+
+
+def _already_angle_domain(rec: Recording, samples_per_rev: int) -> AngleDomain:
+    """A MeshGuard run file's stream is in the angle domain already (``samples_per_rev`` must
+    be the recording's): whole revolutions, bit for bit, at the recorded rate."""
+    revs = rec.samples.shape[1] // samples_per_rev
+    period_s = samples_per_rev / rec.fs_hz
+    return AngleDomain(samples=rec.samples[:, :revs * samples_per_rev],
+                       samples_per_rev=samples_per_rev,
+                       speed_rpm=np.full(revs, 60.0 / period_s),
+                       start_s=rec.start_s + period_s * np.arange(revs), first_rev=0)
+
+
+def _track(rec: Recording, tracking: Tracking, samples_per_rev: int) -> AngleDomain:
+    tacho = tracking.tacho_channel
     tacho_row = _row(rec, tacho) if tracking.mode == "tacho" and tacho is not None else None
     reference = (_row(rec, tracking.reference_channel)
                  if tracking.reference_channel is not None else None)
@@ -292,11 +317,7 @@ def open_replay(
                          pulses_per_rev=tracking.pulses_per_rev,
                          min_speed_rpm=tracking.min_speed_rpm,
                          max_speed_rpm=tracking.max_speed_rpm)
-    sensitivity = np.broadcast_to(np.asarray(1.0 if gains is None else gains, np.float64),
-                                  (len(rec.channels),))
-    infos = [ChannelInfo(rec.channels[i], mounting, 0.0, rec.units[i], float(sensitivity[i]))
-             for i in range(len(rec.channels)) if i != tacho_row]
-    return ReplayNode(domain, infos, source=source, block_samples=block_samples, loop=loop)
+    return domain
 
 
 def _row(rec: Recording, name: str) -> int:

@@ -20,6 +20,7 @@ from typing import Any
 
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
+from common.daq_options import add_daq_options
 
 EXAMPLES = """\
 examples:
@@ -105,6 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--lockstep", action="store_true",
                        help="wait (bounded) for each revolution's drive before simulating it")
     plant.add_argument("--revs", type=int, help="stop cleanly after N revolutions")
+
+    daq = services.add_parser(
+        "daq", help="the DAQ bridge: a recording replayed as the rig's sensor node",
+        description="Read SOURCE, order-track it to the angle domain and publish it as "
+                    "sensor/accel blocks (answering sensor/info); drives are logged and "
+                    "ignored; stops at the end of the replay (exit 0) unless --loop.",
+        epilog="example: meshguard run daq --source csv:run.csv --fs-hz 12800 --channels "
+               "a1,a2,a3 --mesh-order 32 --shaft-rpm 1785 --speed 0")
+    _common(daq)
+    add_daq_options(daq)
 
     for name, text in (("allocator", "control/command → actuator/drive (eqs 3.1–3.12), "
                                       "force and slew limits, watchdog"),
@@ -261,6 +272,17 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
         opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
         return _with_stop(lambda stop: run_plant(cfg, opts, stop))
+    if args.service == "daq":
+        from common.daq_options import replay_from_args
+        from services.daq.service import check_rows
+        from services.daq.service import run as run_daq
+
+        try:
+            node = replay_from_args(args, cfg)
+            check_rows(node)
+        except ValueError as exc:  # RecordingError, OrderTrackingError, SourceShapeError
+            raise ConfigError(str(exc)) from None
+        return _with_stop(lambda stop: run_daq(cfg, node, args.speed, stop))
     if args.service == "allocator":
         from services.allocator.service import run as run_allocator
 

@@ -22,6 +22,7 @@ from common.config import Config
 from common.drive_schedule import DriveSchedule
 from common.gear_plant import GearPlant
 from common.messages import ActuatorDrive, SampleBlock, SensorInfo
+from common.pacing import Pacer
 
 log = logging.getLogger("meshguard.plant")
 POLL_S = 0.005
@@ -109,7 +110,7 @@ class PlantNode:
 
     def run(self, stop: threading.Event) -> None:
         fs = self.cfg.gear.fs_hz
-        t0 = time.monotonic()
+        pacer = Pacer(self.opts.speed, resync_source_s=self.spr / fs)
         first_index = self.plant.next_index
         while not stop.is_set():
             if self.opts.revs is not None and self.plant.rev >= self.opts.revs:
@@ -127,20 +128,13 @@ class PlantNode:
             self.accel.send(SampleBlock, first_index=out.start_index, fs_hz=fs,
                             samples_per_rev=self.spr, angle_rad=float(out.theta[0]),
                             samples=out.sensors)
-            if self.opts.speed > 0:
-                rate = fs * self.opts.speed
-                due = t0 + (self.plant.next_index - first_index) / rate
-                delay = due - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                elif -delay > self.spr / rate:
-                    # this process stalled for over a revolution: resume the simulated clock
-                    # from now rather than publish the backlog back to back, which would eat
-                    # the next revolutions' command deadlines too
-                    self.stalls += 1
-                    t0 += -delay
-                    log.warning("plant stalled %.0f ms (> 1 revolution); pacing resumes from "
-                                "now", -delay * 1e3)
+            lag = pacer.stalls
+            wait = pacer.delay((self.plant.next_index - first_index) / fs, time.monotonic())
+            if pacer.stalls > lag:
+                log.warning("plant stalled (> 1 revolution); pacing resumes from now")
+            if wait > 0:
+                stop.wait(wait)
+        self.stalls = pacer.stalls
         log.info("plant stopped at rev %d: %d drives, %d late, %d rejected, %d lockstep "
                  "timeouts, %d stalls", self.plant.rev, self.schedule.received,
                  self.schedule.late, self.drives.rejects.total, self.lockstep_timeouts,

@@ -1,0 +1,126 @@
+"""The DAQ bridge: a recording replayed as the rig's sensor node (``meshguard run daq``).
+
+Behind the sensor-node interface (common/sensor_node.py ``ReplayNode``, opened with the daq
+options of common/daq_options.py): publishes ``sensor/accel`` blocks with the sensor-stream
+QoS (DROP, like the plant), answers ``sensor/info``, declares ``alive/daq``; paced at
+``--speed`` × real time by the plant's :class:`common.pacing.Pacer` (0: unpaced). The drives
+it receives are validated, logged and counted, and applied to nothing (a replay has no
+actuators). At the end of the replay it stops cleanly (exit 0) unless ``--loop``.
+
+The v1 wire format carries exactly three rows per sample block; a source with another number
+of channels is refused with one line until the C-row block (issue 8, item 2) lands.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from common import keys
+from common.bus import Bus, Inbox, QueryInbox
+from common.config import Config
+from common.messages import ActuatorDrive, SampleBlock, SensorInfo
+from common.pacing import Pacer
+from common.sensor_node import SensorNode
+
+log = logging.getLogger("meshguard.daq")
+WIRE_ROWS = 3  # the v1 SampleBlock's rows
+IDLE_S = 0.05
+
+
+class SourceShapeError(ValueError):
+    """The source cannot be published in this wire format."""
+
+
+def check_rows(node: SensorNode) -> None:
+    """Raise :class:`SourceShapeError` (one line) if the wire cannot carry ``node``'s rows."""
+    info = node.info()
+    if len(info.channels) != WIRE_ROWS:
+        raise SourceShapeError(
+            f"the source has {len(info.channels)} channels "
+            f"({', '.join(c.name for c in info.channels)}); sample blocks carry "
+            f"{WIRE_ROWS} rows until the C-row wire format: choose 3 with --channels")
+
+
+class DaqBridge:
+    """Wires a :class:`SensorNode` to the bus; ``run`` returns at the end or on ``stop``."""
+
+    def __init__(self, cfg: Config, bus: Bus, node: SensorNode, *, speed: float) -> None:
+        check_rows(node)
+        info = node.info()
+        self.cfg, self.bus, self.node = cfg, bus, node
+        self.spr = info.samples_per_rev
+        self.pacer = Pacer(speed, resync_source_s=60.0 / max(info.speed_rpm, 1e-6))
+        self.drives = Inbox("daq")
+        self.queries = QueryInbox()
+        self.accel = bus.publisher(keys.SENSOR_ACCEL, control=False)
+        self.info_seq = 0
+        self.drives_received = 0
+        bus.subscribe(keys.ACTUATOR_DRIVE, self.drives)
+        bus.queryable(keys.SENSOR_INFO, self.queries)
+        bus.declare_alive()
+
+    def _answer_queries(self) -> None:
+        g, info = self.cfg.gear, self.node.info()
+        for query in self.queries.drain():
+            reply = SensorInfo(
+                rig=self.bus.rig, seq=self.info_seq, source="daq",
+                fs_hz=self.spr * info.speed_rpm / 60.0, samples_per_rev=self.spr,
+                block_samples=info.block_samples, sensor_radius_m=g.sensor_radius_m,
+                actuator_radius_m=g.actuator_radius_m, pitch_radius_m=g.pitch_radius_m,
+                pressure_angle_deg=g.pressure_angle_deg,
+                gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2, teeth=g.teeth,
+                speed_rpm=info.speed_rpm, next_index=info.next_index,
+                rejected=self.drives.rejects.total)
+            self.info_seq += 1
+            with query:
+                query.reply(query.key_expr, reply.encode())
+
+    def _take_drive(self) -> np.ndarray | None:
+        """The last valid drive received since the previous block (logged), or None."""
+        latest = None
+        for item in self.drives.drain():
+            drive = self.drives.decode(item, ActuatorDrive)
+            if drive is None:
+                continue
+            self.drives_received += 1
+            if self.drives_received == 1 or self.drives_received % 100 == 0:
+                log.info("drive for rev %d received and ignored (%s; %d so far)", drive.rev,
+                         self.node.drive_outcome(), self.drives_received)
+            latest = drive.forces
+        return latest
+
+    def run(self, stop: threading.Event) -> None:
+        source_s = 0.0
+        while not stop.is_set():
+            self._answer_queries()
+            block = self.node.step(self._take_drive())
+            if block is None:
+                break
+            self.accel.send(SampleBlock, first_index=block.first_index,
+                            fs_hz=self.spr * block.speed_rpm / 60.0, samples_per_rev=self.spr,
+                            angle_rad=block.angle_rad, samples=block.samples)
+            source_s += block.samples.shape[1] * 60.0 / (self.spr * block.speed_rpm)
+            wait = self.pacer.delay(source_s, time.monotonic())
+            if wait > 0:
+                stop.wait(wait)
+        self._answer_queries()
+        info = self.node.info()
+        log.info("daq stopped at sample %d: %d blocks, %d drives received and ignored, %d "
+                 "rejected, %d stalls", info.next_index, self.accel.seq, info.drives_ignored,
+                 self.drives.rejects.total, self.pacer.stalls)
+
+
+def run(cfg: Config, node: SensorNode, speed: float, stop: threading.Event) -> int:
+    """Publish ``node`` until it ends or ``stop``; returns a process exit code."""
+    with Bus(cfg.bus.router_endpoint, cfg.rig, "daq") as bus:
+        bridge = DaqBridge(cfg, bus, node, speed=speed)
+        info = node.info()
+        log.info("daq up: rig %s, %s, %d channels, %d samples/rev, blocks of %d, %.1f rpm",
+                 cfg.rig, info.source, len(info.channels), info.samples_per_rev,
+                 info.block_samples, info.speed_rpm)
+        bridge.run(stop)
+    return 0

@@ -1,0 +1,157 @@
+"""The sensor-node contract over the bus: the plant and the DAQ bridge replaying each format
+(csv, wav, tdms, mcap) as real processes on a real router -- the same message types,
+contiguous seq and sample index, sensor/info answered, liveliness declared, drives accepted
+(plant) or explicitly ignored (replay), a clean stop."""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.bus import Inbox
+from common.config import Config
+from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode, decode_any
+from common.run_file import read_run
+from common.sensor_node import PlantNode, Tracking, open_replay
+from services.record import RunWriter
+from tests.conftest import Spawn, wait_alive
+from tests.test_order_tracking import FS, TEETH, gear_signal, wander, write
+from tests.test_record import wait_for
+
+RIG = "rig1"
+MESH = ("--order-tracking", "mesh", "--mesh-order", str(TEETH), "--shaft-rpm", "600")
+
+
+def recording(tmp_path: Path, fmt: str, rows: int = 3) -> str:
+    _, theta = wander(0.02, duration_s=8.0)
+    signal_rows = np.stack([gear_signal(theta, teeth=TEETH, seed=s) for s in range(rows)])
+    return write(fmt, tmp_path / "wander", signal_rows, [f"a{i + 1}" for i in range(rows)])
+
+
+def run_file(tmp_path: Path) -> str:
+    """A run file as ``meshguard record`` writes it, of 40 plant revolutions."""
+    node, path = PlantNode(Config()), tmp_path / "run.mcap"
+    with path.open("wb") as f:
+        writer = RunWriter(f)
+        for seq in range(40 * 8):
+            b = node.step()
+            msg = SampleBlock(rig=RIG, seq=seq, first_index=b.first_index, fs_hz=5120.0,
+                              samples_per_rev=512, angle_rad=b.angle_rad, samples=b.samples)
+            writer.write(time.time_ns(), keys.topic(RIG, keys.SENSOR_ACCEL), msg.encode())
+        writer.finish({})
+    return f"mcap:{path}"
+
+
+NODES: dict[str, Callable[[Path], tuple[str, ...]]] = {
+    "plant": lambda _: ("run", "plant", "--speed", "1"),
+    **{fmt: (lambda p, fmt=fmt: ("run", "daq", "--source", recording(p, fmt), *MESH,
+                                 *(("--fs-hz", str(FS)) if fmt == "csv" else ()), "--loop"))
+       for fmt in ("csv", "wav", "tdms")},
+    "mcap": lambda p: ("run", "daq", "--source", run_file(p), "--order-tracking", "none",
+                       "--shaft-rpm", "600", "--loop"),
+}
+
+
+def sensor_info(client: zenoh.Session) -> SensorInfo:
+    found: list[SensorInfo] = []
+
+    def answered() -> bool:
+        found.extend(decode(r.ok.payload.to_bytes(), SensorInfo) for r in
+                     client.get(keys.topic(RIG, keys.SENSOR_INFO), timeout=1.0) if r.ok)
+        return bool(found)
+    wait_for(answered, 30, "a sensor/info reply")
+    return found[0]
+
+
+@pytest.mark.parametrize("args", NODES.values(), ids=NODES.keys())
+def test_contract(router: str, client: zenoh.Session, spawn: Spawn, tmp_path: Path,
+                  args: Callable[[Path], tuple[str, ...]]) -> None:
+    inbox = Inbox("test", maxsize=100000)
+    client.declare_subscriber(keys.topic(RIG, keys.SENSOR_ACCEL), inbox.callback)
+    argv = args(tmp_path)
+    proc = spawn(*argv, "--router", router, "--rig", RIG)
+    service = argv[1]
+    wait_alive(client, RIG, service, timeout=60)
+    info = sensor_info(client)
+    assert info.source == service and info.samples_per_rev == 512 and info.speed_rpm > 0
+    drive = ActuatorDrive(rig=RIG, seq=0, rev=10_000, forces=np.zeros((3, 512)),
+                          command_seq=-1)
+    client.declare_publisher(keys.topic(RIG, keys.ACTUATOR_DRIVE)).put(drive.encode())
+    blocks: list[SampleBlock] = []
+
+    def enough() -> bool:
+        for item in inbox.drain():
+            msg = decode_any(item.payload)
+            assert isinstance(msg, SampleBlock)  # the one message type on sensor/accel
+            blocks.append(msg)
+        return len(blocks) >= 24
+    wait_for(enough, 60, "24 sample blocks")
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0  # clean stop
+    assert [b.seq for b in blocks] == list(range(blocks[0].seq, blocks[0].seq + len(blocks)))
+    firsts = [b.first_index for b in blocks]
+    assert firsts == list(range(firsts[0], firsts[0] + 64 * len(blocks), 64))
+    assert all(b.samples.shape == (3, 64) and np.all(np.isfinite(b.samples)) for b in blocks)
+    log = (tmp_path / "proc0.log").read_text()
+    if service == "plant":
+        assert "1 drives" in log  # accepted (and scheduled)
+    else:
+        assert "received and ignored" in log and "1 drives received and ignored" in log
+    alive = client.liveliness().get(keys.alive(RIG, service), timeout=2.0)
+    assert not [r for r in alive if r.ok]  # the token went with the process
+
+
+def test_replay_ends_cleanly_and_mcap_replays_bit_for_bit(
+        router: str, client: zenoh.Session, spawn: Spawn, tmp_path: Path) -> None:
+    source = run_file(tmp_path)
+    inbox = Inbox("test", maxsize=100000)
+    client.declare_subscriber(keys.topic(RIG, keys.SENSOR_ACCEL), inbox.callback)
+    proc = spawn("run", "daq", "--source", source, "--order-tracking", "none",
+                 "--shaft-rpm", "600", "--speed", "2", "--router", router, "--rig", RIG)
+    assert proc.wait(timeout=90) == 0  # the end of the replay, no --loop
+    end = open_replay(source, tracking=Tracking(mode="none", nominal_speed_rpm=600),
+                      samples_per_rev=512, block_samples=64).domain.samples.shape[1]
+    assert end == 40 * 512  # already in the angle domain: every revolution, untouched
+    blocks: list[SampleBlock] = []
+
+    def last() -> bool:
+        blocks.extend(decode(item.payload, SampleBlock) for item in inbox.drain())
+        return bool(blocks) and blocks[-1].first_index + 64 == end
+    wait_for(last, 20, "the replay's last block")
+    first = blocks[0].first_index
+    got = np.concatenate([b.samples for b in blocks], axis=1)
+    reference = np.concatenate([decode(m.data, SampleBlock).samples
+                                for m in read_run(source.removeprefix("mcap:"))], axis=1)
+    assert [b.seq for b in blocks] == list(range(blocks[0].seq, blocks[0].seq + len(blocks)))
+    assert got.tobytes() == reference[:, first:].tobytes()  # bit for bit
+
+
+@pytest.mark.xfail(strict=False, reason="needs wire's C-row SampleBlock (issue 8 item 2); "
+                                        "remove this mark after merging branch wire")
+@pytest.mark.parametrize("rows", [1, 4])
+def test_sources_of_other_than_three_channels_are_published(
+        router: str, client: zenoh.Session, spawn: Spawn, tmp_path: Path, rows: int) -> None:
+    inbox = Inbox("test", maxsize=100000)
+    client.declare_subscriber(keys.topic(RIG, keys.SENSOR_ACCEL), inbox.callback)
+    proc = spawn("run", "daq", "--source", recording(tmp_path, "wav", rows), *MESH,
+                 "--speed", "0", "--router", router, "--rig", RIG)
+    assert proc.wait(timeout=90) == 0
+    blocks = [decode(item.payload, SampleBlock) for item in inbox.drain()]
+    assert blocks and all(b.samples.shape[0] == rows for b in blocks)
+
+
+def test_bad_source_is_one_line(tmp_path: Path) -> None:
+    from tests.test_export import meshguard
+
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    done = meshguard("run", "daq", "--source", f"csv:{empty}", "--fs-hz", "5120")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and str(empty) in done.stderr
