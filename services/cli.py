@@ -28,7 +28,8 @@ from typing import Any, TypeAlias
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
 from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
-from services import credentials_cmd, figures, notify, router
+from common.daq_options import add_daq_options
+from services import baseline_cmd, credentials_cmd, export, figures, notify, record, router
 
 EXAMPLES = """\
 examples:
@@ -118,6 +119,16 @@ def _add_run(sub: Subparsers) -> None:
                        help="wait (bounded) for each revolution's drive before simulating it")
     plant.add_argument("--revs", type=int, help="stop cleanly after N revolutions")
     plant.set_defaults(handler=run_plant)
+    daq = services.add_parser(
+        "daq", help="the DAQ bridge: a recording replayed as the rig's sensor node",
+        description="Read SOURCE, order-track it to the angle domain and publish it as "
+                    "sensor/accel blocks (answering sensor/info); drives are logged and "
+                    "ignored; stops at the end of the replay (exit 0) unless --loop.",
+        epilog="example: meshguard run daq --source csv:run.csv --fs-hz 12800 --channels "
+               "a1,a2,a3 --mesh-order 32 --shaft-rpm 1785 --speed 0")
+    _common(daq)
+    add_daq_options(daq)
+    daq.set_defaults(handler=run_daq)
     for name, text in SERVICE_HELP.items():
         svc = services.add_parser(name, help=text, description=text)
         _common(svc)
@@ -297,6 +308,23 @@ def run_plant(args: argparse.Namespace) -> int:
     return serve("plant", cfg.bus.router_endpoint, lambda stop: run_service(cfg, opts, stop))
 
 
+def run_daq(args: argparse.Namespace) -> int:
+    from common.daq_options import replay_from_args
+    from services.daq.service import check_rows
+    from services.daq.service import run as run_service
+    from services.runtime import serve, setup_logging
+
+    cfg = load_config(args)
+    try:
+        node = replay_from_args(args, cfg)
+        check_rows(node)
+    except ValueError as exc:  # RecordingError, OrderTrackingError, SourceShapeError
+        raise ConfigError(str(exc)) from None
+    setup_logging("daq")
+    return serve("daq", cfg.bus.router_endpoint,
+                 lambda stop: run_service(cfg, node, args.speed, stop))
+
+
 def run_allocator(args: argparse.Namespace) -> int:
     from services.allocator.service import run as run_service
 
@@ -428,7 +456,8 @@ def cmd_alerts(args: argparse.Namespace) -> int:
 # its own ``register(sub)`` here.
 COMMANDS: list[Callable[[Subparsers], None]] = [
     _add_sim, router.register, credentials_cmd.register, _add_run, _add_up, _add_status,
-    _add_alerts, _add_echo, notify.register, figures.register,
+    _add_alerts, _add_echo, notify.register, record.register, export.register,
+    baseline_cmd.register, figures.register,
 ]
 
 
