@@ -23,13 +23,19 @@ def leaves(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
 
 
 def test_every_command_has_its_handler() -> None:
-    found = {path: p.get_default("handler") for path, p in leaves(cli.build_parser())}
-    assert set(found) == {("sim",), ("router",), ("run", "plant"), ("run", "allocator"),
-                          ("run", "controller"), ("run", "monitor"), ("up",), ("status",),
-                          ("alerts",), ("echo",)}
+    parser = cli.build_parser()
+    found = {path: p.get_default("handler") for path, p in leaves(parser)}
+    assert set(found) == {("sim",), ("router",), ("credentials", "init"), ("run", "plant"),
+                          ("run", "daq"), ("run", "allocator"), ("run", "controller"),
+                          ("run", "monitor"), ("run", "dashboard"), ("run", "exporter"),
+                          ("up",), ("status",), ("alerts",), ("echo",), ("notify",),
+                          ("record",), ("export",), ("baseline", "learn"), ("figures",)}
     assert found[("sim",)] is cli.cmd_sim and found[("run", "monitor")] is cli.run_monitor
     assert found[("run", "plant")] is cli.run_plant and found[("up",)] is cli.cmd_up
-    assert len(set(found.values())) == len(found)  # no command runs another's handler
+    # the two read-only web services share one runner; every other command has its own
+    assert found[("run", "dashboard")] is found[("run", "exporter")] is cli.run_web
+    handlers = {path: h for path, h in found.items() if h is not cli.run_web}
+    assert len(set(handlers.values())) == len(handlers)
 
 
 def test_a_plug_in_command_registers_itself_and_its_exit_code_is_returned(
@@ -43,14 +49,14 @@ def test_a_plug_in_command_registers_itself_and_its_exit_code_is_returned(
         return 1 if args.fail == "runtime" else 0
 
     def register(sub: cli.Subparsers) -> None:
-        p = sub.add_parser("figures", help="draw the report's figures")
+        p = sub.add_parser("plugin-demo", help="a plug-in command for this test")
         p.add_argument("--fail", choices=("no", "runtime", "config"), default="no")
         p.set_defaults(handler=handler)
 
     monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, register])
-    assert cli.main(["figures"]) == 0 and calls[-1].command == "figures"
-    assert cli.main(["figures", "--fail", "runtime"]) == 1
-    assert cli.main(["figures", "--fail", "config"]) == 2
+    assert cli.main(["plugin-demo"]) == 0 and calls[-1].command == "plugin-demo"
+    assert cli.main(["plugin-demo", "--fail", "runtime"]) == 1
+    assert cli.main(["plugin-demo", "--fail", "config"]) == 2
     assert len(calls) == 3
 
 

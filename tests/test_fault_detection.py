@@ -19,8 +19,8 @@ from services.monitor.store import AlertStore
 CRACKED = override(Config(), plant={"scenario": "cracked"})
 
 
-def analyse(window: np.ndarray, cfg: Config) -> RevolutionAnalysis:
-    return analyse_revolution(window, **analysis_options(cfg))
+def analyse(window: np.ndarray, cfg: Config, *, images: bool = True) -> RevolutionAnalysis:
+    return analyse_revolution(window, images=images, **analysis_options(cfg))
 
 
 @pytest.mark.parametrize("ideal_control", [False, True])
@@ -69,11 +69,11 @@ def test_the_swt_cross_check_comes_with_the_images() -> None:
     """The SWT's location of the crack (its energy trails the crack by the ringing) is
     computed with the images, and not at all without them."""
     accel = simulate(CRACKED, 3).accel[-512:]
-    a = analyse_revolution(accel, CRACKED)
+    a = analyse(accel, CRACKED)
     assert a.swt_location is not None and 180.0 <= a.swt_location.angle_deg <= 225.0
     assert fd.tooth_index(a.swt_location.angle_deg, 16) in (8, 9)
     np.testing.assert_array_equal(a.orders, np.arange(256.0))
-    quick = analyse_revolution(accel, CRACKED, images=False)
+    quick = analyse(accel, CRACKED, images=False)
     assert quick.swt_location is None and quick.images == {}
     assert quick.location == a.location
 
@@ -107,8 +107,8 @@ def test_learned_spread_of_gaussian_scatter_is_its_standard_deviation() -> None:
         learner = learner.add(float(value))
     # read through the baseline file's format: names with units, as the monitor stores it
     saved = json.loads(learner.baseline().to_json())
-    assert saved["residual_rms_m_per_s2"] == pytest.approx(centre, abs=0.05 * sigma)
-    assert saved["spread_m_per_s2"] == pytest.approx(sigma, rel=0.05)
+    assert saved["median_m_per_s2"] == pytest.approx(centre, abs=0.05 * sigma)
+    assert saved["scaled_mad_m_per_s2"] == pytest.approx(sigma, rel=0.05)
     assert saved["revs"] == 4001
 
 
@@ -117,11 +117,11 @@ def test_a_baseline_file_round_trips_and_bad_ones_are_refused() -> None:
     assert fd.Baseline.from_json(base.to_json()) == base
     good = json.loads(base.to_json())
     for bad in ["not json", "[]", json.dumps({**good, "revs": "many"}),
-                json.dumps({k: v for k, v in good.items() if k != "spread_m_per_s2"}),
-                json.dumps({**good, "residual_rms_m_per_s2": float("nan")}),
-                json.dumps({**good, "residual_rms_m_per_s2": -1.0}),
-                json.dumps({**good, "spread_m_per_s2": -0.1}),
-                json.dumps({**good, "spread_m_per_s2": float("inf")}),
+                json.dumps({k: v for k, v in good.items() if k != "scaled_mad_m_per_s2"}),
+                json.dumps({**good, "median_m_per_s2": float("nan")}),
+                json.dumps({**good, "median_m_per_s2": -1.0}),
+                json.dumps({**good, "scaled_mad_m_per_s2": -0.1}),
+                json.dumps({**good, "scaled_mad_m_per_s2": float("inf")}),
                 json.dumps({**good, "revs": 0})]:
         with pytest.raises(ValueError, match="baseline"):
             fd.Baseline.from_json(bad)

@@ -76,7 +76,7 @@ class DaqBridge:
                 channel_names=tuple(c.name for c in info.channels),
                 channel_mountings=tuple(c.mounting for c in info.channels),
                 channel_angles_deg=np.array([c.angle_deg for c in info.channels]),
-                channel_units=tuple(c.unit for c in info.channels),
+                channel_units=tuple(c.unit or "arbitrary" for c in info.channels),
                 channel_sensitivities=np.array([c.sensitivity for c in info.channels]),
                 rejected=self.drives.rejects.total)
             self.info_seq += 1
