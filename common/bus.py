@@ -23,11 +23,14 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import zenoh
 
 from . import keys
+from .connect import open_client
+from .credentials import client_config_for
 from .messages import (
     Message,
     MessageError,
@@ -430,11 +433,15 @@ def _alive_pairs(found: list[str]) -> list[tuple[str, int]]:
 
 
 class ZenohBus(_Wiring):
-    """One service's zenoh session for one rig (:class:`Bus`)."""
+    """One service's zenoh session for one rig (:class:`Bus`), as the identity of ``service``
+    from the credential directory ``credentials`` (common/credentials.py). Waits for the router
+    as long as it takes, until ``stop`` is set (:class:`~common.connect.ConnectInterrupted`)."""
 
-    def __init__(self, endpoint: str, rig: str, service: str) -> None:
+    def __init__(self, endpoint: str, rig: str, service: str, credentials: Path, *,
+                 stop: threading.Event | None = None) -> None:
         super().__init__(rig, service)
-        self.session = open_session(endpoint)
+        self.session = open_session(endpoint, service, credentials,
+                                    stop=stop or threading.Event())
         self._lock = threading.Lock()
         self._declared: list[Any] = []
 
@@ -503,9 +510,13 @@ def reply_on(query: Query, key: str, payload: bytes) -> bool:
     return False
 
 
-def open_session(endpoint: str) -> zenoh.Session:
-    """The one place a MeshGuard client opens its zenoh session."""
-    return zenoh.open(client_config(endpoint))
+def open_session(endpoint: str, service: str, credentials: Path, *, stop: threading.Event
+                 ) -> zenoh.Session:
+    """The one place a MeshGuard service opens its zenoh session: as ``service``'s identity,
+    waiting for the router for ever ("waiting for router at …" once) but not past ``stop``."""
+    return open_client(lambda ms: client_config_for(credentials, service, endpoint,
+                                                    connect_timeout_ms=ms),
+                       endpoint, timeout_s=None, stop=stop, log=log)
 
 
 # ---------------------------------------------------------------------------------------------

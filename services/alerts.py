@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import threading
+from pathlib import Path
 from typing import TextIO
 
-import zenoh
-
 from common import keys
-from common.bus import Inbox, client_config
+from common.bus import Inbox
+from common.connect import WAIT_S, open_client
+from common.credentials import client_config_for
 from common.messages import SEVERITY_RANK, Alert, MessageError, decode
 from services.echo import to_json
+
+log = logging.getLogger("meshguard.alerts")
 
 
 def line(alert: Alert, as_json: bool) -> str:
@@ -24,10 +28,13 @@ def line(alert: Alert, as_json: bool) -> str:
 
 
 def follow(endpoint: str, rig: str, *, severity: str, as_json: bool, stop: threading.Event,
-           out: TextIO = sys.stdout) -> int:
-    """Print live alerts of ``rig`` (or ``*``) at or above ``severity`` until stopped."""
+           credentials: Path, out: TextIO = sys.stdout) -> int:
+    """Print live alerts of ``rig`` (or ``*``) at or above ``severity`` until stopped (the
+    viewer identity of ``credentials``; waits ``WAIT_S`` for the router)."""
     inbox = Inbox("alerts")
-    with zenoh.open(client_config(endpoint)) as session:
+    with open_client(lambda ms: client_config_for(credentials, "alerts", endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=WAIT_S, stop=stop, log=log) as session:
         session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
         while not stop.is_set():
             item = inbox.get(timeout=0.1)
@@ -42,7 +49,8 @@ def follow(endpoint: str, rig: str, *, severity: str, as_json: bool, stop: threa
 
 
 def history(endpoint: str, rig: str, *, from_rev: int | None, to_rev: int | None,
-            severity: str, as_json: bool, timeout: float, out: TextIO = sys.stdout) -> int:
+            severity: str, as_json: bool, timeout: float, credentials: Path,
+            out: TextIO = sys.stdout) -> int:
     """Print the stored alerts (one reply per alert, each on its own key below
     ``monitor/alerts/history/``). Exit code 1 if the monitor refused the query or no monitor of
     the rig is alive: with a live monitor, no reply means no stored alerts."""
@@ -51,7 +59,10 @@ def history(endpoint: str, rig: str, *, from_rev: int | None, to_rev: int | None
     selector = f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}/**?{params}"
     refused = False
     alerts = []
-    with zenoh.open(client_config(endpoint, connect_timeout_ms=int(timeout * 1000))) as session:
+    with open_client(lambda ms: client_config_for(credentials, "alerts", endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=timeout, stop=threading.Event(),
+                     log=log) as session:
         for reply in session.get(selector, timeout=timeout):
             if reply.ok is None:
                 err = reply.err

@@ -23,6 +23,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, TypeAlias
 
 from common import config as config_mod
@@ -49,6 +50,7 @@ def _common(p: argparse.ArgumentParser, *, rig_help: str = "rig id ([a-z0-9-]+)"
     p.add_argument("--rig", help=f"{rig_help}; overrides the config file")
     p.add_argument("--router", metavar="ENDPOINT", type=endpoint,
                    help="zenoh router to connect to (default from config: tcp/127.0.0.1:7447)")
+    credentials_cmd.add_option(p)
 
 
 def _model_options(p: argparse.ArgumentParser) -> None:
@@ -283,7 +285,9 @@ def run_plant(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     setup_logging("plant")
     opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
-    return serve("plant", cfg.bus.router_endpoint, lambda stop: run_service(cfg, opts, stop))
+    creds = credentials_cmd.directory(args)
+    return serve("plant", cfg.bus.router_endpoint, creds,
+                 lambda stop: run_service(cfg, opts, stop, creds))
 
 
 def run_allocator(args: argparse.Namespace) -> int:
@@ -304,13 +308,15 @@ def run_monitor(args: argparse.Namespace) -> int:
     return _run_service("monitor", run_service, args)
 
 
-def _run_service(name: str, run_service: Callable[[Config, Any], int],
+def _run_service(name: str, run_service: Callable[[Config, Any, Path], int],
                  args: argparse.Namespace) -> int:
     from services.runtime import serve, setup_logging
 
     cfg = load_config(args)
+    creds = credentials_cmd.directory(args)
     setup_logging(name)
-    return serve(name, cfg.bus.router_endpoint, lambda stop: run_service(cfg, stop))
+    return serve(name, cfg.bus.router_endpoint, creds,
+                 lambda stop: run_service(cfg, stop, creds))
 
 
 RUN_SERVICE: dict[str, Handler] = {
@@ -325,7 +331,8 @@ def cmd_echo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--count {args.count}: must be ≥ 1")
     return _with_stop(lambda stop: echo.run(cfg.bus.router_endpoint, args.key, rig,
                                             count=args.count, timeout=args.timeout,
-                                            full=args.full, stop=stop))
+                                            full=args.full, stop=stop,
+                                            credentials=credentials_cmd.directory(args)))
 
 
 def _passthrough(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
@@ -363,7 +370,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             "controller": ["run", "controller", *common, *controller],
             "monitor": ["run", "monitor", *common]}
     rigs = [cfg.rig] if args.rigs is None else [f"rig{i}" for i in range(1, args.rigs + 1)]
-    return up.run(cfg.bus.router_endpoint, rigs, argv)
+    return up.run(cfg.bus.router_endpoint, rigs, argv,
+                  credentials=credentials_cmd.directory(args))
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -373,7 +381,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     from services.runtime import graceful_stop
 
     with graceful_stop() as stop:
-        found = up.status(cfg.bus.router_endpoint, rig, timeout_s=args.timeout, stop=stop)
+        found = up.status(cfg.bus.router_endpoint, rig, timeout_s=args.timeout,
+                          credentials=credentials_cmd.directory(args), stop=stop)
     if args.json:
         print(json.dumps(found))
     elif not found:
@@ -392,10 +401,12 @@ def cmd_alerts(args: argparse.Namespace) -> int:
     if args.history:
         return alerts.history(cfg.bus.router_endpoint, rig, from_rev=args.from_rev,
                               to_rev=args.to_rev, severity=args.severity, as_json=args.json,
-                              timeout=args.timeout)
+                              timeout=args.timeout,
+                              credentials=credentials_cmd.directory(args))
     return _with_stop(lambda stop: alerts.follow(cfg.bus.router_endpoint, rig,
                                                  severity=args.severity, as_json=args.json,
-                                                 stop=stop))
+                                                 stop=stop,
+                                                 credentials=credentials_cmd.directory(args)))
 
 
 # One register function per command, in --help order; a plug-in command module adds

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-import zenoh
 
 from common import keys
-from common.bus import Inbox, client_config
+from common.bus import Inbox
+from common.connect import WAIT_S, open_client
+from common.credentials import client_config_for
 from common.messages import Message, MessageError, decode_any
 
+log = logging.getLogger("meshguard.echo")
 SMALL_ARRAY = 64  # arrays up to this size (per-order data, say) are printed in full
 
 
@@ -47,16 +51,21 @@ def key_for(key: str, rig: str) -> str:
 
 
 def run(endpoint: str, key: str, rig: str, *, count: int | None, timeout: float | None,
-        full: bool, stop: threading.Event, out: TextIO = sys.stdout) -> int:
-    """Print messages until ``count`` arrived, ``timeout`` s passed, or ``stop``.
+        full: bool, stop: threading.Event, credentials: Path, out: TextIO = sys.stdout) -> int:
+    """Print messages until ``count`` arrived, ``timeout`` s passed, or ``stop``, as the
+    viewer identity of the credential directory ``credentials``.
 
-    Exit code 0, or 1 when the timeout ends it before ``count`` messages.
+    Exit code 0, or 1 when the timeout ends it before ``count`` messages. Waits for the router
+    up to ``timeout`` s (else ``WAIT_S``): :class:`~common.connect.RouterUnavailable`.
     """
     selector = key_for(key, rig)
     inbox = Inbox("echo")
     printed = 0
     deadline = None if timeout is None else time.monotonic() + timeout
-    with zenoh.open(client_config(endpoint)) as session:
+    with open_client(lambda ms: client_config_for(credentials, "echo", endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=WAIT_S if timeout is None else timeout, stop=stop,
+                     log=log) as session:
         sub = session.declare_subscriber(selector, inbox.callback)
         try:
             while not stop.is_set() and (count is None or printed < count):

@@ -15,10 +15,11 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from types import FrameType
 
-from common.bus import client_config
 from common.connect import WAIT_S, ConnectInterrupted, RouterUnavailable, open_client
+from common.credentials import client_config_for
 
 ROUTER_WAIT_S = WAIT_S  # how long a service started by hand waits for its router
 
@@ -54,31 +55,36 @@ def graceful_stop(on_force: Callable[[], None] | None = None) -> Iterator[thread
             signal.signal(sig, old)
 
 
-def wait_for_router(endpoint: str, stop: threading.Event, *, log: logging.Logger,
-                    timeout_s: float = ROUTER_WAIT_S) -> None:
-    """Return once a router answers at ``endpoint`` (logging "waiting for router at …" if it
-    does not at once); :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is
-    set (:class:`ConnectInterrupted`)."""
-    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
-                     timeout_s=timeout_s, stop=stop, log=log):
+def wait_for_router(endpoint: str, service: str, credentials: Path, stop: threading.Event, *,
+                    log: logging.Logger, timeout_s: float = ROUTER_WAIT_S) -> None:
+    """Return once the router at ``endpoint`` lets ``service``'s identity (from the credential
+    directory ``credentials``) in, logging "waiting for router at …" if it does not at once;
+    :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is set
+    (:class:`ConnectInterrupted`); :class:`~common.credentials.CredentialsError` naming the
+    file when the identity is missing."""
+    with open_client(lambda ms: client_config_for(credentials, service, endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=timeout_s, stop=stop, log=log):
         pass
 
 
-def serve(service: str, endpoint: str, body: Callable[[threading.Event], int], *,
-          router_wait_s: float = ROUTER_WAIT_S) -> int:
+def serve(service: str, endpoint: str, credentials: Path,
+          body: Callable[[threading.Event], int], *, router_wait_s: float = ROUTER_WAIT_S
+          ) -> int:
     """Run a service: signal handling, wait for the router, then ``body(stop)``.
 
     Exit code: ``body``'s; 1 with one error line when no router answers within
-    ``router_wait_s``; 0 when stopped while waiting.
+    ``router_wait_s``; 0 when stopped while waiting (before ``body`` or in it).
     """
     log = logging.getLogger(f"meshguard.{service}")
     with graceful_stop() as stop:
         try:
-            wait_for_router(endpoint, stop, log=log, timeout_s=router_wait_s)
+            wait_for_router(endpoint, service, credentials, stop, log=log,
+                            timeout_s=router_wait_s)
+            return body(stop)
         except ConnectInterrupted:
             log.info("stopped before the router answered")
             return 0
         except RouterUnavailable as exc:
             log.error("%s", exc)
             return 1
-        return body(stop)

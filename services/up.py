@@ -30,14 +30,16 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from common import credentials as credentials_mod
 from common import keys
-from common.bus import client_config
 from common.config import ConfigError
 from common.connect import EndpointError, open_client, parse_endpoint
+from common.credentials import client_config_for
 from services import procs
 from services.runtime import graceful_stop
 
@@ -150,20 +152,23 @@ class Supervisor:
                 procs.kill(child.proc)
 
 
-def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]]
-         ) -> tuple[Child, list[Child]]:
+def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]],
+         credentials: Path) -> tuple[Child, list[Child]]:
     """The router and one child per (rig, service); ``service_argv[service]`` gets
-    ``--rig <rig>`` appended."""
-    router = Child("router", None, ["router", "--listen", endpoint])
-    services = [Child(name, rig, [*service_argv[name], "--rig", rig])
+    ``--rig <rig>`` appended; every child gets ``--credentials <credentials>``."""
+    creds = ["--credentials", str(credentials)]
+    router = Child("router", None, ["router", "--listen", endpoint, *creds])
+    services = [Child(name, rig, [*service_argv[name], "--rig", rig, *creds])
                 for name in SERVICES for rig in rigs]
     return router, services
 
 
 def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], *,
-        policy: RestartPolicy = RestartPolicy()) -> int:
+        credentials: Path, policy: RestartPolicy = RestartPolicy()) -> int:
     """Run the router and every rig's services until the plants are done or a signal stops
-    it. Raises :class:`ConfigError` (exit 2) if the router's port is taken."""
+    it, with a fresh credential set for this run in ``credentials`` (printed; never replacing
+    a set ``up`` did not make). Raises :class:`ConfigError` (exit 2) if the router's port is
+    taken or ``credentials`` holds another set."""
     try:
         _, host, port = parse_endpoint(endpoint)
     except EndpointError as exc:
@@ -172,16 +177,19 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
         raise ConfigError(f"{endpoint}: port {port} is taken (another router or another "
                           f"program listens there); choose a free one with --router "
                           f"tcp/{host}:PORT")
-    router, services = plan(endpoint, rigs, service_argv)
+    credentials = Path(credentials).resolve()  # the children run in the repository root
+    credentials_mod.init_for_run(credentials)
+    print(f"credentials: {credentials}", flush=True)
+    router, services = plan(endpoint, rigs, service_argv, credentials)
     sup = Supervisor(router, services, policy, (host, port))
     with graceful_stop(on_force=sup.kill) as stop:
         try:
-            return _run(sup, endpoint, rigs, stop)
+            return _run(sup, endpoint, credentials, stop)
         finally:
             sup.stop()
 
 
-def _run(sup: Supervisor, endpoint: str, rigs: Sequence[str], stop: threading.Event) -> int:
+def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Event) -> int:
     router = sup.router
     router.start()
     assert router.proc is not None
@@ -205,8 +213,9 @@ def _run(sup: Supervisor, endpoint: str, rigs: Sequence[str], stop: threading.Ev
             rig, service, pid = keys.parse_alive(key)
             announce.put(f"{service} up: rig {rig} (pid {pid})")
 
-    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
-                     timeout_s=ROUTER_START_S, stop=stop, log=log) as session:
+    with open_client(lambda ms: client_config_for(credentials, "up", endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=ROUTER_START_S, stop=stop, log=log) as session:
         session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
         # the sensor nodes last, once the others listen, so no one misses revolution 0
         others = [c for c in sup.services if c.service != "plant"]
@@ -230,12 +239,15 @@ def _run(sup: Supervisor, endpoint: str, rigs: Sequence[str], stop: threading.Ev
     return 0
 
 
-def status(endpoint: str, rig: str, *, timeout_s: float, stop: threading.Event | None = None
-           ) -> list[dict[str, Any]]:
-    """Live services (rig, service, pid) from their liveliness tokens, sorted. Raises
-    :class:`~common.connect.RouterUnavailable` when no router answers within ``timeout_s``."""
-    with open_client(lambda ms: client_config(endpoint, connect_timeout_ms=ms), endpoint,
-                     timeout_s=timeout_s, stop=stop or threading.Event(), log=log) as session:
+def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
+           stop: threading.Event | None = None) -> list[dict[str, Any]]:
+    """Live services (rig, service, pid) from their liveliness tokens, sorted, asked as the
+    viewer identity of ``credentials``. Raises :class:`~common.connect.RouterUnavailable`
+    when no router answers within ``timeout_s``."""
+    with open_client(lambda ms: client_config_for(credentials, "status", endpoint,
+                                                  connect_timeout_ms=ms),
+                     endpoint, timeout_s=timeout_s, stop=stop or threading.Event(),
+                     log=log) as session:
         return [dataclasses.asdict(a) for a in sorted(procs.alive(session, rig,
                                                                   timeout_s=timeout_s))]
 

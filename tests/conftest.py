@@ -1,36 +1,67 @@
-"""Shared fixtures: a real zenoh router on a free loopback port, client sessions, and
-MeshGuard processes started the way a user starts them (:mod:`services.procs`)."""
+"""Shared fixtures: a real zenoh router on a free loopback port (the shipped access-control
+policy, user/password authentication), client sessions as each identity, and MeshGuard
+processes started the way a user starts them (:mod:`services.procs`).
+
+One credential set serves the whole test session; every process a test starts finds it
+through ``$MESHGUARD_CREDENTIALS`` (a ``meshguard up`` in a test replaces it with a fresh one:
+it was made by :func:`credentials.init_for_run`)."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import IO
 
 import pytest
 import zenoh
 
-from common.bus import Bus, MemoryNetwork, ZenohBus, client_config, router_config
+from common import credentials
+from common.bus import Bus, MemoryNetwork, ZenohBus
 from services import procs
 from services.procs import ROOT, free_port
+from services.router import DEFAULT_POLICY
 
-__all__ = ["ROOT", "Spawn", "free_port", "gone", "up_config", "wait_alive"]
+__all__ = ["ROOT", "SessionAs", "Spawn", "free_port", "gone", "up_config", "wait_alive"]
+
+SessionAs = Callable[[str], zenoh.Session]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def creds(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The test session's credential set, in ``$MESHGUARD_CREDENTIALS`` for every process."""
+    directory = tmp_path_factory.mktemp("credentials") / "set"
+    credentials.init_for_run(directory)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(credentials.DIRECTORY_ENV, str(directory))
+        yield directory
 
 
 @pytest.fixture
-def router() -> Iterator[str]:
-    """An in-process router session; yields its endpoint."""
+def router(creds: Path) -> Iterator[str]:
+    """An in-process router with the shipped access-control policy (deploy/router.json5) and
+    the session's credentials; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(router_config(endpoint)):
+    with zenoh.open(credentials.router_config_for(creds, config_file=DEFAULT_POLICY,
+                                                  listen=[endpoint])):
         yield endpoint
 
 
 @pytest.fixture
-def client(router: str) -> Iterator[zenoh.Session]:
-    with zenoh.open(client_config(router)) as session:
-        yield session
+def session_as(router: str, creds: Path) -> Iterator[SessionAs]:
+    """``session_as("controller")``: a client session of the router as that identity (or a
+    service's: ``"plant"`` is ``sensor``), closed at teardown."""
+    with ExitStack() as stack:
+        yield lambda identity: stack.enter_context(
+            zenoh.open(credentials.client_config_for(creds, identity, router)))
+
+
+@pytest.fixture
+def client(session_as: SessionAs) -> zenoh.Session:
+    """A read-only (viewer) session: hears everything, its puts are dropped by the router."""
+    return session_as("viewer")
 
 
 class Spawn:
@@ -95,14 +126,17 @@ BusFactory = Callable[[str], Bus]
 @pytest.fixture(params=["memory", "zenoh"])
 def make_bus(request: pytest.FixtureRequest) -> Iterator[BusFactory]:
     """``make_bus(service)``: a bus for rig ``rig1``, all on one in-memory network or all
-    clients of one real router (the same test runs on both); closed at teardown."""
+    clients of one real router (the same test runs on both), each as ``service``'s identity
+    (the router's access control applies: name services that may do what the test does);
+    closed at teardown."""
     made: list[Bus] = []
     network = MemoryNetwork()
     endpoint = request.getfixturevalue("router") if request.param == "zenoh" else ""
+    creds: Path = request.getfixturevalue("creds")
 
     def make(service: str) -> Bus:
         bus: Bus = (network.bus("rig1", service) if request.param == "memory"
-                    else ZenohBus(endpoint, "rig1", service))
+                    else ZenohBus(endpoint, "rig1", service, creds))
         made.append(bus)
         return bus
 

@@ -14,7 +14,7 @@ from common import keys
 from common.config import Config
 from common.messages import AllocatorState, ControlCommand, SampleBlock
 from tests.closed_loop import Recorder, start_loop, wait_for
-from tests.conftest import Spawn
+from tests.conftest import SessionAs, Spawn
 
 ALPHA_F = 0.2 * 500.0
 START = 10
@@ -156,7 +156,7 @@ def test_killing_the_controller_trips_the_watchdog(router: str, spawn: Spawn, tm
 
 
 def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Path,
-                                         client: zenoh.Session, recorder: Recorder) -> None:
+                                         session_as: SessionAs, recorder: Recorder) -> None:
     """Malformed, wrong-version, non-finite and out-of-range messages on control/command and
     sensor/accel are rejected and counted; the drive stays what the controller commands."""
     path = tmp_path / "loop.toml"
@@ -164,8 +164,9 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
     common = ("--router", router, "--config", str(path))
     spawn("run", "allocator", *common)
     spawn("run", "controller", *common)
-    cmd_pub = client.declare_publisher(keys.topic("rig1", keys.CONTROL_COMMAND))
-    accel_pub = client.declare_publisher(keys.topic("rig1", keys.SENSOR_ACCEL))
+    # from the identities that may publish there: the router drops anyone else's puts
+    cmd_pub = session_as("controller").declare_publisher(keys.topic("rig1", keys.CONTROL_COMMAND))
+    accel_pub = session_as("sensor").declare_publisher(keys.topic("rig1", keys.SENSOR_ACCEL))
     spawn("run", "plant", *common, "--lockstep", "--speed", "0", "--revs", "30")
     wait_for(lambda r: 3 in r.controller, 60, recorder)
     # seq 0 reads as a publisher restart, so these cannot lock the real controller out
@@ -195,7 +196,7 @@ def test_bad_input_never_moves_the_drive(router: str, spawn: Spawn, tmp_path: Pa
 
 
 def test_controller_restarts_from_zero_after_the_allocators_watchdog(
-        router: str, spawn: Spawn, tmp_path: Path, client: zenoh.Session,
+        router: str, spawn: Spawn, tmp_path: Path, session_as: SessionAs,
         recorder: Recorder) -> None:
     """When the allocator says its watchdog zeroed the drive, the controller does not wind
     up against the missing force: it restarts from zero and converges again."""
@@ -203,7 +204,7 @@ def test_controller_restarts_from_zero_after_the_allocators_watchdog(
     start_loop(spawn, router, tmp_path, revs=revs, config={"plant": {"lockstep_timeout_s": 5.0}})
     wait_for(lambda r: 30 in r.controller, 60, recorder)
     assert abs(recorder.record.force_amplitude(30, 16) - ALPHA_F) < 0.01 * ALPHA_F
-    pub = client.declare_publisher(keys.topic("rig1", keys.CONTROL_STATE))
+    pub = session_as("allocator").declare_publisher(keys.topic("rig1", keys.CONTROL_STATE))
     pub.put(AllocatorState(rig="rig1", seq=0, rev=31, peak_force_n=0.0, max_residual=0.0,
                            clipped=False, watchdog=True, rejected=0, stale=0).encode())
     rec = wait_for(lambda r: revs - 1 in r.controller, 90, recorder)

@@ -18,7 +18,7 @@ from common import keys
 from common.bus import Inbox
 from common.messages import Alert, ControllerState, Metrics, SampleBlock, TfdFrame, decode
 from tests.closed_loop import toml
-from tests.conftest import ROOT, Spawn, wait_alive
+from tests.conftest import ROOT, SessionAs, Spawn, wait_alive
 
 ONSET = 20
 
@@ -196,7 +196,9 @@ def test_monitor_restart_loses_and_duplicates_nothing(
 
 def test_bad_input_on_every_monitor_topic_is_counted(
         router: str, spawn: Spawn, tmp_path: Path, record: MonitorRecord,
-        client: zenoh.Session) -> None:
+        client: zenoh.Session, session_as: SessionAs) -> None:
+    """Malformed input from the identities that may publish there (the router drops the
+    rest): rejected and counted, no alert."""
     start(spawn, router, client, tmp_path, {}, revs=60)
     record.wait(lambda r: 5 in r.metrics, 60)
     good_block = SampleBlock(rig="rig1", seq=0, first_index=0, fs_hz=5120.0,
@@ -213,7 +215,8 @@ def test_bad_input_on_every_monitor_topic_is_counted(
                                       rejected=0, gaps=0,
                                       clipped=False, watchdog=False, diverged=False)
                                   .encode().replace(b"\xa4cost\xcb", b"\xa4cosx\xcb")])):
-        pub = client.declare_publisher(keys.topic("rig1", topic))
+        owner = session_as("sensor" if topic == keys.SENSOR_ACCEL else "controller")
+        pub = owner.declare_publisher(keys.topic("rig1", topic))
         for payload in payloads:
             pub.put(payload)
     rec = record.wait(lambda r: 59 in r.metrics, 60)

@@ -13,7 +13,7 @@ from common.bus import Inbox
 from common.config import Config, override
 from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode
 from common.plant_config import simulate_config as simulate
-from tests.conftest import Spawn
+from tests.conftest import SessionAs, Spawn
 
 
 def sensor_info(client: zenoh.Session, rig: str, until: Callable[[SensorInfo], bool],
@@ -77,11 +77,12 @@ def test_plant_answers_sensor_info_and_declares_liveliness(router: str, client: 
 
 
 def test_plant_counts_late_drives_and_rejects_malformed_ones(router: str, client: zenoh.Session,
+                                                              session_as: SessionAs,
                                                               spawn: Spawn) -> None:
     spawn("run", "plant", "--router", router)
     started = sensor_info(client, "rig1", lambda info: info.next_index >= 2 * 512)
     assert started is not None and started.next_index >= 2 * 512
-    pub = client.declare_publisher(keys.topic("rig1", keys.ACTUATOR_DRIVE))
+    pub = session_as("allocator").declare_publisher(keys.topic("rig1", keys.ACTUATOR_DRIVE))
 
     def drive(seq: int, rev: int, samples: int = 512) -> None:
         pub.put(ActuatorDrive(rig="rig1", seq=seq, rev=rev, forces=np.zeros((3, samples)),

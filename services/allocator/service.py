@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -122,8 +123,9 @@ class AllocatorNode:
                  self.commands.rejects.total, dict(self.commands.rejects.counts), self.stale)
 
 
-def run(cfg: Config, stop: threading.Event) -> int:
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "allocator") as bus:
+def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "allocator", credentials,
+                  stop=stop) as bus:
         node = AllocatorNode(cfg, bus)
         log.info("allocator up: rig %s, limits %.0f N, %.3g N/s, watchdog %d revs", cfg.rig,
                  cfg.allocator.max_force_n, cfg.allocator.max_slew_n_per_s,

@@ -23,6 +23,7 @@ import logging
 import math
 import threading
 import time
+from pathlib import Path
 from typing import cast
 
 import numpy as np
@@ -146,8 +147,9 @@ class ControllerNode:
                  self.control.restarts)
 
 
-def run(cfg: Config, stop: threading.Event) -> int:
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "controller") as bus:
+def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "controller", credentials,
+                  stop=stop) as bus:
         node = ControllerNode(cfg, bus)
         c = cfg.controller
         log.info("controller up: rig %s, mode %s from rev %d, orders %s, μ = %g, identify %s",

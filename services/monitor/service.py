@@ -304,8 +304,9 @@ def _int_param(text: str | None) -> int | None:
         raise ValueError(f"{text!r} is not an integer revolution") from None
 
 
-def run(cfg: Config, stop: threading.Event) -> int:
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "monitor") as bus:
+def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "monitor", credentials,
+                  stop=stop) as bus:
         node = MonitorNode(cfg, bus)
         log.info("monitor up: rig %s, %s + swt every revolution (hop %d), baseline %d revs, "
                  "alerts in %s", cfg.rig, cfg.monitor.kernel, cfg.monitor.hop_samples,

@@ -15,6 +15,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from common import keys
 from common.bus import Bus, Inbox, QueryInbox, ZenohBus
@@ -147,11 +148,12 @@ class PlantNode:
                  self.stalls)
 
 
-def run(cfg: Config, opts: PlantOptions, stop: threading.Event) -> int:
+def run(cfg: Config, opts: PlantOptions, stop: threading.Event, credentials: Path) -> int:
     """Run the plant until ``opts.revs`` or ``stop``; returns a process exit code."""
     if opts.speed < 0 or not math.isfinite(opts.speed):
         raise ValueError(f"--speed {opts.speed}: must be ≥ 0 (0 = unpaced)")
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "plant") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "plant", credentials,
+                  stop=stop) as bus:
         node = PlantNode(cfg, bus, opts)
         log.info("plant up: rig %s, scenario %s, %g Hz, %d samples/rev, blocks of %d",
                  cfg.rig, cfg.plant.scenario, cfg.gear.fs_hz, node.spr,
