@@ -110,14 +110,14 @@ def open_client(conf_factory: Callable[[int], zenoh.Config], endpoint: str, *,
             return zenoh.open(conf_factory(attempt_ms))
         except zenoh.ZError as exc:
             reason = zenoh_message(exc)
+        if not waiting:  # said even when the first attempt used up the timeout (a busy host)
+            waiting = True
+            limit = "" if timeout_s is None else f" (up to {timeout_s:g} s)"
+            log.warning("waiting for router at %s%s; Ctrl-C to stop", endpoint, limit)
+            log.debug("zenoh: %s", reason)
         if deadline is not None and time.monotonic() >= deadline:
             other = "" if reason.startswith("Unable to connect") else f"; zenoh: {reason}"
             raise RouterUnavailable(f"no router at {endpoint} after {timeout_s:g} s{other} "
                                     f"(start one with `meshguard router --listen {endpoint}` "
                                     f"or `meshguard up`)")
         stop.wait(max(0.0, attempt_ms / 1e3 - (time.monotonic() - t0)))  # failed fast: pace
-        if not waiting:
-            waiting = True
-            limit = "" if timeout_s is None else f" (up to {timeout_s:g} s)"
-            log.warning("waiting for router at %s%s; Ctrl-C to stop", endpoint, limit)
-            log.debug("zenoh: %s", reason)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import sys
 import threading
 from pathlib import Path
@@ -20,11 +19,11 @@ import zenoh
 
 from common import credentials
 from common.config import ConfigError
+from common.connect import EndpointError, endpoint, zenoh_message
 from common.zenoh_config import listen_endpoints, router_config
 
 log = logging.getLogger("meshguard.router")
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "deploy" / "router.json5"
-_ENDPOINT = re.compile(r"(tcp|tls)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.-]+):[0-9]{1,5}")
 
 DESCRIPTION = """\
 Run the zenoh router every MeshGuard service connects to as a client (zenoh's router is a
@@ -40,14 +39,6 @@ examples:
   meshguard router --credentials DIR --listen tls/0.0.0.0:7448 --listen tcp/127.0.0.1:7447
   meshguard router --credentials DIR --connect tls/bench-pc:7448   # a mesh of two routers
 """
-
-
-def check_endpoint(endpoint: str) -> str:
-    """``endpoint`` if it is ``tcp/HOST:PORT`` or ``tls/HOST:PORT``; ConfigError otherwise."""
-    match = _ENDPOINT.fullmatch(endpoint)
-    if not match or not 0 < int(endpoint.rsplit(":", 1)[1]) < 65536:
-        raise ConfigError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
-    return endpoint
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -74,17 +65,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def configure(args: argparse.Namespace) -> zenoh.Config:
-    """The router configuration the command line asks for; ConfigError (one line) if it is
-    inconsistent or a file is missing."""
-    listen = [check_endpoint(e) for e in args.listen] if args.listen else None
-    connect = [check_endpoint(e) for e in args.connect]
+    """The router configuration the command line asks for; ConfigError or EndpointError (one
+    line) if it is inconsistent, an endpoint malformed or a file missing."""
+    listen = [endpoint(e) for e in args.listen] if args.listen else None
+    connect = [endpoint(e) for e in args.connect]
     if args.no_auth:
         if args.credentials is not None:
             raise ConfigError("--no-auth and --credentials contradict each other")
         return router_config(listen or ["tcp/127.0.0.1:7447"], connect=connect)
-    for endpoint in connect:
-        if not endpoint.startswith("tls/"):
-            raise ConfigError(f"--connect {endpoint}: a router-to-router link must be tls/ "
+    for other in connect:
+        if not other.startswith("tls/"):
+            raise ConfigError(f"--connect {other}: a router-to-router link must be tls/ "
                               f"(the routers recognise each other by their certificates; "
                               f"zenoh's user/password authenticates only the dialling side)")
     if not args.config.is_file():
@@ -101,7 +92,7 @@ def serve(conf: zenoh.Config, stop: threading.Event) -> int:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         log.error("cannot start the router on %s: %s (is another one running?)", endpoints,
-                  str(exc).split(" at /")[0])
+                  zenoh_message(exc))
         return 1
     with session:
         log.info("router listening on %s", endpoints)
@@ -115,7 +106,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     try:
         conf = configure(args)
-    except ConfigError as exc:
+    except (ConfigError, EndpointError) as exc:
         print(f"meshguard router: error: {exc}", file=sys.stderr)
         return 2
     setup_logging("router")

@@ -75,7 +75,7 @@ def metrics(rev: int) -> dict[str, Any]:
 
 def test_a_put_reaches_every_matching_subscriber(make_bus: BusFactory,
                                                  stop: threading.Event) -> None:
-    a, b, c = make_bus("a"), make_bus("b"), make_bus("c")
+    a, b, c = make_bus("monitor"), make_bus("dashboard"), make_bus("record")
     mine, every_rig, other = Inbox("b"), Inbox("c"), Inbox("b-other")
     b.subscribe(keys.MONITOR_METRICS, mine)
     b.subscribe(keys.MONITOR_TFD, other)
@@ -97,7 +97,7 @@ def test_a_put_reaches_every_matching_subscriber(make_bus: BusFactory,
 
 def test_wait_wakes_on_a_message_from_another_thread(make_bus: BusFactory,
                                                      stop: threading.Event) -> None:
-    a, b = make_bus("a"), make_bus("b")
+    a, b = make_bus("allocator"), make_bus("dashboard")
     commands, states = Inbox("b"), Inbox("b-state")
     b.subscribe(keys.CONTROL_COMMAND, commands)
     b.subscribe(keys.CONTROL_STATE, states)
@@ -117,7 +117,7 @@ def test_wait_wakes_on_a_message_from_another_thread(make_bus: BusFactory,
 
 
 def test_wait_returns_when_stop_is_set(make_bus: BusFactory) -> None:
-    bus, stop = make_bus("a"), threading.Event()
+    bus, stop = make_bus("dashboard"), threading.Event()
     done = threading.Event()
     waiter = threading.Thread(target=lambda: (bus.wait(stop, 3600.0), done.set()))
     waiter.start()
@@ -128,7 +128,7 @@ def test_wait_returns_when_stop_is_set(make_bus: BusFactory) -> None:
 
 def test_a_queryable_is_answered_by_the_services_thread(make_bus: BusFactory,
                                                         stop: threading.Event) -> None:
-    server, client = make_bus("server"), make_bus("client")
+    server, client = make_bus("monitor"), make_bus("dashboard")
     queries = QueryInbox()
     server.queryable(f"{keys.MONITOR_ALERT_HISTORY}/**", queries)
     history = keys.topic("rig1", keys.MONITOR_ALERT_HISTORY)
@@ -161,7 +161,7 @@ def test_a_queryable_is_answered_by_the_services_thread(make_bus: BusFactory,
 
 
 def test_liveliness_is_visible_until_the_bus_closes(make_bus: BusFactory) -> None:
-    watcher, service = make_bus("watcher"), make_bus("monitor")
+    watcher, service = make_bus("dashboard"), make_bus("monitor")
     assert watcher.alive("monitor") == []
     service.declare_alive()
     until(lambda: [s for s, _ in watcher.alive("monitor")] == ["monitor"])
@@ -193,7 +193,7 @@ def test_a_memory_query_nobody_finalises_times_out_with_an_error_reply() -> None
 
 def test_a_reply_must_intersect_the_query_on_both_buses(make_bus: BusFactory,
                                                         stop: threading.Event) -> None:
-    server, client = make_bus("server"), make_bus("client")
+    server, client = make_bus("monitor"), make_bus("dashboard")
     queries = QueryInbox()
     server.queryable(f"{keys.MONITOR_ALERT_HISTORY}/**", queries)
     errors: list[Exception] = []
@@ -234,15 +234,16 @@ def test_the_allocator_answers_a_command_with_a_drive(make_bus: BusFactory,
                                                       stop: threading.Event) -> None:
     cfg = Config()
     controller, allocator_bus = make_bus("controller"), make_bus("allocator")
+    watcher = make_bus("dashboard")  # the controller may not hear actuator/drive: a viewer
     drives, states = Inbox("test-drives"), Inbox("test-states")
-    controller.subscribe(keys.ACTUATOR_DRIVE, drives)
-    controller.subscribe(keys.CONTROL_STATE, states)
+    watcher.subscribe(keys.ACTUATOR_DRIVE, drives)
+    watcher.subscribe(keys.CONTROL_STATE, states)
     node = AllocatorNode(cfg, allocator_bus)  # declares its liveliness after subscribing
     thread = threading.Thread(target=node.run, args=(stop,))
     thread.start()
     try:
         until(lambda: any(s == "allocator" for s, _ in controller.alive()))
-        connected(allocator_bus, controller)
+        connected(allocator_bus, watcher)
         pub = controller.publisher(keys.CONTROL_COMMAND, control=True)
         pub.send(ControlCommand, apply_from_rev=3, orders=(16,), w_n=np.array([100.0]),
                  v_n=np.array([0.0]), mode="fixed")
@@ -278,8 +279,10 @@ def received(bus: Bus, inbox: Inbox, stop: threading.Event, n: int) -> list[Rece
 
 def test_a_forged_huge_seq_never_locks_the_real_publisher_out(
         make_bus: BusFactory, stop: threading.Event) -> None:
-    real, forger, consumer = make_bus("allocator"), make_bus("forger"), make_bus("controller")
-    inbox = Inbox("controller")
+    # the forger: a session of an identity the router lets put control/state (the
+    # controller's); what it forges is the allocator's state
+    real, forger, consumer = make_bus("allocator"), make_bus("controller"), make_bus("monitor")
+    inbox = Inbox("monitor")
     consumer.subscribe(keys.CONTROL_STATE, inbox)
     connected(real, consumer)
     connected(forger, consumer)
@@ -302,8 +305,8 @@ def test_a_forged_huge_seq_never_locks_the_real_publisher_out(
 
 def test_a_body_for_another_rig_is_rejected(make_bus: BusFactory,
                                             stop: threading.Event) -> None:
-    forger, consumer = make_bus("forger"), make_bus("plant")
-    inbox = Inbox("plant")
+    forger, consumer = make_bus("allocator"), make_bus("controller")
+    inbox = Inbox("controller")
     consumer.subscribe(keys.CONTROL_STATE, inbox)
     connected(forger, consumer)
     pub = forger.publisher(keys.CONTROL_STATE, control=True)  # meshguard/rig1/control/state
@@ -345,7 +348,7 @@ def monitor(make_bus: BusFactory, tmp_path: Path, stop: threading.Event
         node.store.add(node.alert_pub.build(
             Alert, id=f"rig1:sensor_gap:{rev}:raise:test", kind="sensor_gap",
             severity="warning", rev=rev, message="gap", evidence={"gaps": 1.0}))
-    client = make_bus("client")
+    client = make_bus("dashboard")
     thread = threading.Thread(target=node.run, args=(stop,))
     thread.start()
     try:
@@ -381,18 +384,19 @@ def test_a_bad_history_query_gets_an_error_reply_and_the_monitor_carries_on(
 
 
 def test_alerts_history_tells_no_alerts_from_no_monitor(
-        router: str, tmp_path: Path, stop: threading.Event,
+        router: str, creds: Path, tmp_path: Path, stop: threading.Event,
         capsys: pytest.CaptureFixture[str]) -> None:
     def history(**params: Any) -> tuple[int, list[str], str]:
         out = io.StringIO()
         code = alerts.history(router, "rig1", **{"from_rev": None, "to_rev": None, **params},
-                              severity="info", as_json=True, timeout=2.0, out=out)
+                              severity="info", as_json=True, timeout=2.0, credentials=creds,
+                              out=out)
         return code, out.getvalue().splitlines(), capsys.readouterr().err
 
     code, lines, err = history()
     assert (code, lines) == (1, []) and "no monitor" in err
     cfg = override(Config(), monitor={"data_dir": str(tmp_path)})
-    with ZenohBus(router, "rig1", "monitor") as bus:
+    with ZenohBus(router, "rig1", "monitor", creds) as bus:
         node = MonitorNode(cfg, bus)
         thread = threading.Thread(target=node.run, args=(stop,))
         thread.start()

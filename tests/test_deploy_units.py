@@ -18,8 +18,8 @@ import pytest
 
 from common import config as config_mod
 from common import credentials
+from common.connect import parse_endpoint
 from services.cli import build_parser
-from services.router import check_endpoint
 from tests.conftest import ROOT
 
 UNITS = sorted((ROOT / "deploy" / "systemd").glob("*.service"))
@@ -119,7 +119,7 @@ def test_a_host_example_has_what_its_units_read(host: Path) -> None:
         argv = env_file(host / "router.env")["MESHGUARD_ROUTER_ARGS"].split()
         args = build_parser().parse_args(["router", *argv])
         for endpoint in [*args.listen, *args.connect]:
-            check_endpoint(endpoint)
+            parse_endpoint(endpoint)
         assert all(e.startswith("tls/") for e in args.connect)
 
 

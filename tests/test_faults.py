@@ -21,8 +21,8 @@ import pytest
 import zenoh
 
 from common import keys
-from common.bus import client_config
 from common.config import Config
+from common.credentials import client_config_for
 from common.messages import ActuatorDrive, SampleBlock, decode
 from services import procs
 from tests.conftest import ROOT, free_port, gone, up_config
@@ -184,8 +184,6 @@ def test_clients_without_a_router_say_so_and_exit() -> None:
     assert f"no router at {endpoint} after 10 s" in err and "Traceback" not in err
 
 
-@pytest.mark.xfail(strict=True, reason="services/echo.py still opens with connect.timeout_ms "
-                   "= -1: the lead plugs common.connect.open_client in (then drop this mark)")
 def test_echo_without_a_router_exits_within_its_timeout() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = run_cli("echo", "sensor/accel", "--router", endpoint, "--timeout", "2", timeout=15)
@@ -232,13 +230,13 @@ def check_watchdog(bus: Traffic, t_kill: float, watchdog_revs: int) -> None:
           20, "commands realised again after the controller's restart")
 
 
-def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up]) -> None:
+def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up], creds: Path) -> None:
     """During a closed-loop run, kill -9 each service in turn: back within 3 s (liveliness);
     the controller killed → a zero drive within watchdog_revs + 1 revolutions, commands again
     after its restart; the router killed → restarted, data flows within 3 s of its return."""
     up = up_run("--speed", "1")
     router_pid = up.wait_up({"router", *SERVICES})["router"]
-    with zenoh.open(client_config(up.endpoint)) as session:
+    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session:
         bus = Traffic(session, RIG)
         until(lambda: len(bus.drives_after(0)) > 5, 30, "drives flowing")
         for service in ("allocator", "monitor", "controller", "plant"):
