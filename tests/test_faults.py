@@ -23,7 +23,7 @@ import zenoh
 from common import keys
 from common.config import Config
 from common.credentials import client_config_for
-from common.messages import ActuatorDrive, SampleBlock, decode
+from common.messages import ActuatorDrive, Alert, ControlCommand, SampleBlock, decode
 from services import procs
 from tests.conftest import ROOT, free_port, gone, up_config
 
@@ -296,3 +296,49 @@ def test_a_second_ctrl_c_forces() -> None:
         if proc.poll() is None:
             proc.kill()
         proc.stdout.close()
+
+
+# -- the viewer identity against the real services -------------------------------------------
+
+
+def test_a_viewer_cannot_move_the_actuators_of_up(up_run: Callable[..., Up], creds: Path
+                                                  ) -> None:
+    """Under ``up`` (control off: every real drive is zero), the viewer identity puts valid
+    drives of 500 N at the mesh order, a 900 N command and an ALARM alert, each as a
+    restarted publisher (seq 0). The router drops them: no drive but zeros is ever seen (what
+    the viewer hears, the plant hears: the router routes both alike), the allocator never
+    realises the command, no forged alert is heard or stored. The viewer still hears every
+    topic (the positive control)."""
+    up = up_run("--speed", "1", "--control", "off")
+    up.wait_up({"router", *SERVICES})
+    spr, order = Config().gear.samples_per_rev, Config().gear.teeth
+    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session, \
+            zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as forger:
+        bus = Traffic(session, RIG)
+        alerts: list[str] = []
+        session.declare_subscriber(keys.topic(RIG, keys.MONITOR_ALERTS),
+                                   lambda s: alerts.append(s.payload.to_bytes().decode(
+                                       errors="replace")))
+        until(lambda: len(bus.drives_after(0)) > 5 and len(bus.blocks) > 5, 30,
+              "drives and blocks")
+        now = max(rev for _, rev in bus.blocks)
+        k = np.arange(spr)
+        forces = np.tile(500.0 * np.cos(2 * np.pi * order * k / spr), (3, 1))
+        for seq, rev in enumerate(range(now + 2, now + 12)):
+            forger.put(keys.topic(RIG, keys.ACTUATOR_DRIVE), ActuatorDrive(
+                rig=RIG, seq=seq, rev=rev, forces=forces, command_seq=-1).encode())
+        forger.put(keys.topic(RIG, keys.CONTROL_COMMAND), ControlCommand(
+            rig=RIG, seq=0, apply_from_rev=now + 2, orders=(order,), w_n=np.array([900.0]),
+            v_n=np.array([0.0]), mode="fixed").encode())
+        forger.put(keys.topic(RIG, keys.MONITOR_ALERTS), Alert(
+            rig=RIG, seq=0, id="rig1:forged", kind="tooth_fault", severity="alarm",
+            rev=now, message="forged", evidence={}).encode())
+        until(lambda: max(rev for _, rev in bus.blocks) > now + 14, 30,
+              "the plant past the forged revolutions")
+    drives = bus.drives_after(0)
+    assert {d.rev for d in drives} >= set(range(now + 2, now + 12))
+    assert all(np.abs(d.forces).max() == 0.0 for d in drives)
+    assert not any("forged" in a for a in alerts)
+    stored = run_cli("alerts", "--history", "--json", "--router", up.endpoint, timeout=30)
+    assert stored.returncode == 0, stored.stderr
+    assert "forged" not in stored.stdout
