@@ -43,7 +43,7 @@ from loop_report import BusResult, bus_section, dump
 from report import header
 from stall_probe import StallStats, ThreadStallProbe
 
-from common.bus import client_config
+from common import credentials
 from common.config import load as load_config
 from services import procs
 
@@ -143,9 +143,11 @@ def bus_run(rpm: float, revs: int, workdir: Path, progress: Callable[[str], None
     spr, block, delay = g.samples_per_rev, cfg.plant.block_samples, cfg.controller.delay_revs
     warmup = max(20, math.ceil(2.0 * g.shaft_hz))
     margin = max(200, math.ceil(10.0 * g.shaft_hz))
-    common = ("--config", str(cfg_path), "--router", endpoint)
     logdir = workdir / f"{rpm:g}rpm-blas-{blas_threads}"
     logdir.mkdir(exist_ok=True)
+    creds = logdir / "credentials"  # a fresh set for each run, as `meshguard up` makes
+    credentials.init(creds, force=True)
+    common = ("--config", str(cfg_path), "--router", endpoint, "--credentials", str(creds))
     children = Children(logdir, blas_threads)
     obs = Observer(spr, block)
     t_start, load0 = time.monotonic(), os.getloadavg()[0]
@@ -154,12 +156,12 @@ def bus_run(rpm: float, revs: int, workdir: Path, progress: Callable[[str], None
     probe: ThreadStallProbe | None = None
     end_rev = warmup + revs + delay  # the drive computed from the last measured revolution
     try:
-        children.start("router", "router", "--listen", endpoint)
+        children.start("router", "router", "--listen", endpoint, "--credentials", str(creds))
         if not procs.wait_for_port("127.0.0.1", port, timeout_s=20.0,
                                    alive=lambda: children.procs["router"].poll() is None):
             children.check()
             raise RuntimeError(f"the router did not come up on {endpoint}")
-        with zenoh.open(client_config(endpoint)) as session:
+        with zenoh.open(credentials.client_config_for(creds, "viewer", endpoint)) as session:
             subs = obs.subscribe(session, RIG)
             children.start("allocator", "run", "allocator", *common)
             children.start("controller", "run", "controller", *common, "--mode", "adaptive")

@@ -5,6 +5,11 @@ Children are ``meshguard router`` and ``meshguard run <service> --rig <rig>`` wi
 passed through; every rig gets a plant, an allocator, a controller and a monitor, all on the
 one router. What a user can rely on:
 
+- A fresh credential set for the run (common/credentials.py: a random password per identity,
+  0600 files) is written to ``--credentials DIR`` (default ``$MESHGUARD_CREDENTIALS`` or
+  ``var/meshguard/credentials``) and printed (``credentials: DIR``); the router and every child
+  get ``--credentials DIR``, and ``echo``/``alerts``/``status`` find it at the same default.
+  A set ``up`` did not make (``meshguard credentials init``) is never replaced (exit 2).
 - A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
   not start, and a program that is not a router on the port cannot make it hang. A port
   taken while a dead router waits for its restart ends the run (exit 1).
