@@ -26,10 +26,19 @@ def test_every_command_has_its_handler() -> None:
     found = {path: p.get_default("handler") for path, p in leaves(cli.build_parser())}
     assert set(found) == {("sim",), ("router",), ("run", "plant"), ("run", "allocator"),
                           ("run", "controller"), ("run", "monitor"), ("up",), ("status",),
-                          ("alerts",), ("echo",)}
+                          ("alerts",), ("echo",), ("credentials", "init"), ("figures",)}
     assert found[("sim",)] is cli.cmd_sim and found[("run", "monitor")] is cli.run_monitor
     assert found[("run", "plant")] is cli.run_plant and found[("up",)] is cli.cmd_up
     assert len(set(found.values())) == len(found)  # no command runs another's handler
+
+
+def test_every_command_that_connects_takes_a_credential_directory() -> None:
+    parser = cli.build_parser()
+    for words in (["run", "plant"], ["run", "allocator"], ["run", "controller"],
+                  ["run", "monitor"], ["up"], ["status"], ["alerts"], ["echo", "sensor/accel"],
+                  ["router"]):
+        args = parser.parse_args([*words, "--credentials", "some/dir"])
+        assert args.credentials == Path("some/dir"), words
 
 
 def test_a_plug_in_command_registers_itself_and_its_exit_code_is_returned(
