@@ -32,12 +32,14 @@ Each service also declares its own ``alive/<service>/*`` token and answers its o
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import secrets
 import shutil
 import stat
 import subprocess
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +47,7 @@ from pathlib import Path
 import zenoh
 
 from .config import ConfigError
+from .connect import open_client
 from .zenoh_config import Tls, client_config, listen_endpoints, router_config
 
 IDENTITIES = ("sensor", "allocator", "controller", "monitor", "viewer", "mesh")
@@ -177,6 +180,16 @@ def client_config_for(directory: Path, service: str, endpoint: str, *,
         else None
     return client_config(endpoint, user=ident.user, password=ident.password, tls=tls,
                          connect_timeout_ms=connect_timeout_ms)
+
+
+def open_session_as(service: str, endpoint: str, directory: Path, *, stop: threading.Event,
+                    log: logging.Logger, timeout_s: float | None = None) -> zenoh.Session:
+    """A client session of ``service``'s identity (from ``directory``) to the router at
+    ``endpoint``: waits up to ``timeout_s`` (None: as long as it takes) and honours ``stop``
+    (common/connect.py ``open_client``)."""
+    return open_client(lambda ms: client_config_for(directory, service, endpoint,
+                                                    connect_timeout_ms=ms),
+                       endpoint, timeout_s=timeout_s, stop=stop, log=log)
 
 
 def router_config_for(directory: Path, *, config_file: Path, listen: Sequence[str] | None = None,

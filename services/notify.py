@@ -29,10 +29,12 @@ import zenoh
 
 from common import config as config_mod
 from common import delivery, keys
-from common.bus import Inbox, client_config
+from common.bus import Inbox
 from common.config import ConfigError
+from common.credentials import open_session_as
 from common.delivery import Mark
 from common.messages import Alert, MessageError, decode
+from services import credentials_cmd
 from services.rig_feed import history_selector
 
 log = logging.getLogger("meshguard.notify")
@@ -58,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "<monitor.data_dir>/notify-<hash of the URL>.json)")
     p.add_argument("--config", metavar="FILE", help="deployment TOML (router, data_dir)")
     p.add_argument("--router", metavar="ENDPOINT", help="zenoh router (default from config)")
+    credentials_cmd.add_option(p)
     p.set_defaults(handler=run)
 
 
@@ -82,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("notify")
     notifier = Notifier(args.url, args.severity, state, marks)
     with graceful_stop() as stop:
-        return notifier.run(cfg.bus.router_endpoint, args.rig, stop, home_rig=cfg.rig)
+        return notifier.run(cfg.bus.router_endpoint, args.rig, stop, home_rig=cfg.rig,
+                            credentials=credentials_cmd.directory(args))
 
 
 class Notifier:
@@ -94,7 +98,8 @@ class Notifier:
         self.delivered = 0
         self.failed = 0  # alerts the webhook refused for good (HTTP 4xx)
 
-    def run(self, endpoint: str, rig: str, stop: threading.Event, *, home_rig: str) -> int:
+    def run(self, endpoint: str, rig: str, stop: threading.Event, *, home_rig: str,
+            credentials: Path) -> int:
         """Deliver alerts of ``rig`` (or ``*``) until ``stop``; the liveliness token goes
         under ``rig``, or ``home_rig`` (the config's) when watching every rig."""
         inbox = Inbox("notify")
@@ -104,7 +109,7 @@ class Notifier:
             if sample.kind == zenoh.SampleKind.PUT:
                 monitors.put(str(sample.key_expr))
 
-        with zenoh.open(client_config(endpoint)) as session:
+        with open_session_as("notify", endpoint, credentials, stop=stop, log=log) as session:
             session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
             session.liveliness().declare_subscriber(keys.alive(rig, "monitor"), on_token)
             token = session.liveliness().declare_token(

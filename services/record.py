@@ -23,6 +23,7 @@ import zenoh
 from common.bus import Inbox, ZenohBus
 from common.messages import MessageError, decode_any
 from common.run_file import GAPS_CHANNEL, MESSAGE_ENCODING, SUMMARY_METADATA, Gap, GapTracker
+from services import credentials_cmd
 
 log = logging.getLogger("meshguard.record")
 QUEUE_MESSAGES = 65536
@@ -42,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="deployment TOML")
     p.add_argument("--rig", help="rig id ([a-z0-9-]+); overrides the config file")
     p.add_argument("--router", metavar="ENDPOINT", help="zenoh router to connect to")
+    credentials_cmd.add_option(p)
     p.add_argument("--out", required=True, metavar="RUN.mcap", help="file to write")
     p.add_argument("--topics", metavar="T1,T2",
                    help="topics under meshguard/<rig>/ to record (default: all, '**')")
@@ -130,15 +132,15 @@ def _drain(inbox: _Stamped, writer: RunWriter, stop: threading.Event) -> None:
                                        inbox.overflow - reported))
 
 
-def record(endpoint: str, rig: str, out: Path, topics: list[str],
-           stop: threading.Event) -> int:
+def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threading.Event,
+           credentials: Path) -> int:
     """Record until ``stop``; returns the exit code."""
     try:
         stream = out.open("wb")
     except OSError as exc:
         log.error("cannot write %s: %s", out, exc.strerror)
         return 1
-    with stream, ZenohBus(endpoint, rig, "record") as bus:
+    with stream, ZenohBus(endpoint, rig, "record", credentials, stop=stop) as bus:
         writer = RunWriter(stream)
         inbox = _Stamped()
         done = threading.Event()
@@ -171,4 +173,5 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--topics: {topic!r} is not a topic like sensor/accel")
     setup_logging("record")
     with graceful_stop() as stop:
-        return record(cfg.bus.router_endpoint, cfg.rig, Path(args.out), topics, stop)
+        return record(cfg.bus.router_endpoint, cfg.rig, Path(args.out), topics, stop,
+                      credentials_cmd.directory(args))

@@ -38,6 +38,17 @@ def test_every_command_has_its_handler() -> None:
     assert len(set(handlers.values())) == len(handlers)
 
 
+def test_every_command_that_connects_takes_a_credential_directory() -> None:
+    parser = cli.build_parser()
+    for words in (["run", "plant"], ["run", "allocator"], ["run", "controller"],
+                  ["run", "monitor"], ["run", "dashboard"], ["run", "exporter"], ["up"],
+                  ["status"], ["alerts"], ["echo", "sensor/accel"], ["router"],
+                  ["record", "--out", "x.mcap"], ["notify", "--url", "http://127.0.0.1:1/"],
+                  ["run", "daq", "--source", "csv:x.csv"]):
+        args = parser.parse_args([*words, "--credentials", "some/dir"])
+        assert args.credentials == Path("some/dir"), words
+
+
 def test_a_plug_in_command_registers_itself_and_its_exit_code_is_returned(
         monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[argparse.Namespace] = []

@@ -21,9 +21,9 @@ import pytest
 import zenoh
 
 from common import keys
-from common.bus import client_config
 from common.config import Config
-from common.messages import ActuatorDrive, SampleBlock, decode
+from common.credentials import client_config_for
+from common.messages import ActuatorDrive, Alert, ControlCommand, SampleBlock, decode
 from services import procs
 from tests.conftest import ROOT, free_port, gone, up_config
 
@@ -184,8 +184,6 @@ def test_clients_without_a_router_say_so_and_exit() -> None:
     assert f"no router at {endpoint} after 10 s" in err and "Traceback" not in err
 
 
-@pytest.mark.xfail(strict=True, reason="services/echo.py still opens with connect.timeout_ms "
-                   "= -1: the lead plugs common.connect.open_client in (then drop this mark)")
 def test_echo_without_a_router_exits_within_its_timeout() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = run_cli("echo", "sensor/accel", "--router", endpoint, "--timeout", "2", timeout=15)
@@ -232,13 +230,13 @@ def check_watchdog(bus: Traffic, t_kill: float, watchdog_revs: int) -> None:
           20, "commands realised again after the controller's restart")
 
 
-def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up]) -> None:
+def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up], creds: Path) -> None:
     """During a closed-loop run, kill -9 each service in turn: back within 3 s (liveliness);
     the controller killed → a zero drive within watchdog_revs + 1 revolutions, commands again
     after its restart; the router killed → restarted, data flows within 3 s of its return."""
     up = up_run("--speed", "1")
     router_pid = up.wait_up({"router", *SERVICES})["router"]
-    with zenoh.open(client_config(up.endpoint)) as session:
+    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session:
         bus = Traffic(session, RIG)
         until(lambda: len(bus.drives_after(0)) > 5, 30, "drives flowing")
         for service in ("allocator", "monitor", "controller", "plant"):
@@ -298,3 +296,49 @@ def test_a_second_ctrl_c_forces() -> None:
         if proc.poll() is None:
             proc.kill()
         proc.stdout.close()
+
+
+# -- the viewer identity against the real services -------------------------------------------
+
+
+def test_a_viewer_cannot_move_the_actuators_of_up(up_run: Callable[..., Up], creds: Path
+                                                  ) -> None:
+    """Under ``up`` (control off: every real drive is zero), the viewer identity puts valid
+    drives of 500 N at the mesh order, a 900 N command and an ALARM alert, each as a
+    restarted publisher (seq 0). The router drops them: no drive but zeros is ever seen (what
+    the viewer hears, the plant hears: the router routes both alike), the allocator never
+    realises the command, no forged alert is heard or stored. The viewer still hears every
+    topic (the positive control)."""
+    up = up_run("--speed", "1", "--control", "off")
+    up.wait_up({"router", *SERVICES})
+    spr, order = Config().gear.samples_per_rev, Config().gear.teeth
+    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session, \
+            zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as forger:
+        bus = Traffic(session, RIG)
+        alerts: list[str] = []
+        session.declare_subscriber(keys.topic(RIG, keys.MONITOR_ALERTS),
+                                   lambda s: alerts.append(s.payload.to_bytes().decode(
+                                       errors="replace")))
+        until(lambda: len(bus.drives_after(0)) > 5 and len(bus.blocks) > 5, 30,
+              "drives and blocks")
+        now = max(rev for _, rev in bus.blocks)
+        k = np.arange(spr)
+        forces = np.tile(500.0 * np.cos(2 * np.pi * order * k / spr), (3, 1))
+        for seq, rev in enumerate(range(now + 2, now + 12)):
+            forger.put(keys.topic(RIG, keys.ACTUATOR_DRIVE), ActuatorDrive(
+                rig=RIG, seq=seq, rev=rev, forces=forces, command_seq=-1).encode())
+        forger.put(keys.topic(RIG, keys.CONTROL_COMMAND), ControlCommand(
+            rig=RIG, seq=0, apply_from_rev=now + 2, orders=(order,), w_n=np.array([900.0]),
+            v_n=np.array([0.0]), mode="fixed").encode())
+        forger.put(keys.topic(RIG, keys.MONITOR_ALERTS), Alert(
+            rig=RIG, seq=0, id="rig1:forged", kind="tooth_fault", severity="alarm",
+            rev=now, message="forged", evidence={}).encode())
+        until(lambda: max(rev for _, rev in bus.blocks) > now + 14, 30,
+              "the plant past the forged revolutions")
+    drives = bus.drives_after(0)
+    assert {d.rev for d in drives} >= set(range(now + 2, now + 12))
+    assert all(np.abs(d.forces).max() == 0.0 for d in drives)
+    assert not any("forged" in a for a in alerts)
+    stored = run_cli("alerts", "--history", "--json", "--router", up.endpoint, timeout=30)
+    assert stored.returncode == 0, stored.stderr
+    assert "forged" not in stored.stdout

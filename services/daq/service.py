@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -118,9 +119,10 @@ class DaqBridge:
                  self.drives.rejects.total, self.pacer.stalls)
 
 
-def run(cfg: Config, node: SensorNode, speed: float, stop: threading.Event) -> int:
+def run(cfg: Config, node: SensorNode, speed: float, stop: threading.Event,
+        credentials: Path) -> int:
     """Publish ``node`` until it ends or ``stop``; returns a process exit code."""
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "daq") as bus:
+    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "daq", credentials, stop=stop) as bus:
         bridge = DaqBridge(cfg, bus, node, speed=speed)
         info = node.info()
         log.info("daq up: rig %s, %s, %d channels, %d samples/rev, blocks of %d, %.1f rpm",

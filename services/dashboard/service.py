@@ -15,6 +15,7 @@ import asyncio
 import logging
 import os
 import threading
+from pathlib import Path
 
 import zenoh
 from bokeh.application import Application
@@ -24,8 +25,8 @@ from bokeh.server.server import Server
 from tornado.ioloop import IOLoop, PeriodicCallback
 
 from common import keys
-from common.bus import client_config
 from common.config import Config
+from common.credentials import open_session_as
 from common.rig_view import RigView
 from services.rig_feed import RigFeed
 
@@ -108,10 +109,13 @@ class WebServer:
         self._thread.join(timeout=10)
 
 
-def run(cfg: Config, stop: threading.Event, *, address: str = "127.0.0.1") -> int:
-    """Serve the dashboard on ``cfg.bus.dashboard_port`` until ``stop``."""
+def run(cfg: Config, stop: threading.Event, credentials: Path, *,
+        address: str = "127.0.0.1") -> int:
+    """Serve the dashboard on ``cfg.bus.dashboard_port`` until ``stop``, connected as the
+    read-only identity from ``credentials``."""
     port = cfg.bus.dashboard_port
-    with zenoh.open(client_config(cfg.bus.router_endpoint)) as session:
+    with open_session_as("dashboard", cfg.bus.router_endpoint, credentials, stop=stop,
+                         log=log) as session:
         hub = Hub(cfg, session)
         web = WebServer(hub, address, port)
         try:

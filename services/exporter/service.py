@@ -32,15 +32,15 @@ import os
 import threading
 from collections import Counter
 from collections.abc import Iterator
+from pathlib import Path
 
-import zenoh
 from prometheus_client import start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector, CollectorRegistry
 
 from common import keys
-from common.bus import client_config
 from common.config import Config
+from common.credentials import open_session_as
 from common.rig_view import RigView, amplitude_db, controller_orders
 from services.rig_feed import RigFeed
 
@@ -129,11 +129,14 @@ class RigCollector(Collector):
                                 lost=self.feed.lost)
 
 
-def run(cfg: Config, stop: threading.Event, *, address: str = "127.0.0.1") -> int:
-    """Serve ``/metrics`` on ``cfg.bus.exporter_port`` until ``stop``."""
+def run(cfg: Config, stop: threading.Event, credentials: Path, *,
+        address: str = "127.0.0.1") -> int:
+    """Serve ``/metrics`` on ``cfg.bus.exporter_port`` until ``stop``, connected as the
+    read-only identity from ``credentials``."""
     port = cfg.bus.exporter_port
     lock = threading.Lock()
-    with zenoh.open(client_config(cfg.bus.router_endpoint)) as session:
+    with open_session_as("exporter", cfg.bus.router_endpoint, credentials, stop=stop,
+                         log=log) as session:
         feed = RigFeed(session, "exporter", topics=TOPICS, new_view=lambda rig: RigView(
             rig, teeth=cfg.gear.teeth, gravity_m_per_s2=cfg.sensors.gravity_m_per_s2))
         registry = CollectorRegistry(auto_describe=False)
