@@ -168,4 +168,6 @@ def test_every_alert_once_in_order_across_kill_9(router: str, spawn: Spawn,
     print(f"{len(ids)} alerts delivered ({delivered_before} before kill -9): {ids}")
     assert len(ids) == len(set(ids))
     assert len(ids) > delivered_before  # the restarted notifier delivered the rest
-    assert json.loads(state.read_text())["rigs"]["rig1"]["id"] == ids[-1]
+    # the mark is written once the webhook has acknowledged the POST, so it may trail it
+    wait("the state file marking the last delivery",
+         lambda: json.loads(state.read_text())["rigs"]["rig1"]["id"] == ids[-1], 10)
