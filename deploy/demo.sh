@@ -1,29 +1,38 @@
 #!/usr/bin/env bash
 # `make demo`: the whole system on an embedded zenoh router, in the foreground (Ctrl-C stops).
 # A cracked gear whose crack appears at revolution 30, adaptive control from revolution 10,
-# paced at real time; the fault alerts are printed as they come.
+# paced at real time; the web dashboard on http://127.0.0.1:8080/, the fault alerts printed
+# as they come.
 set -euo pipefail
 venv=${1:-.venv}
 mg="$venv/bin/meshguard"
 router="tcp/127.0.0.1:${MESHGUARD_PORT:-7447}"
 data=${MESHGUARD_DATA:-var/demo}
+creds="$data/credentials"  # `meshguard up` makes a fresh set here for its run
+dashboard_port=${MESHGUARD_DASHBOARD_PORT:-8080}
 rm -rf "$data" && mkdir -p "$data"
 printf '[monitor]\ndata_dir = "%s"\n' "$data" > "$data/demo.toml"
 pids=()
 cleanup() { for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done; wait; }
 trap cleanup EXIT INT TERM
-"$mg" up --router "$router" --config "$data/demo.toml" --scenario "${MESHGUARD_SCENARIO:-cracked}" \
-    --fault-onset-rev 30 --control adaptive --control-start-rev 10 --noise 0.07 \
-    ${MESHGUARD_DEMO_REVS:+--revs "$MESHGUARD_DEMO_REVS"} & pids+=($!)
+"$mg" up --router "$router" --config "$data/demo.toml" --credentials "$creds" \
+    --scenario "${MESHGUARD_SCENARIO:-cracked}" --fault-onset-rev 30 --control adaptive \
+    --control-start-rev 10 --noise 0.07 ${MESHGUARD_DEMO_REVS:+--revs "$MESHGUARD_DEMO_REVS"} &
+pids+=($!)
+for _ in $(seq 100); do [ -e "$creds/viewer.json" ] && break; sleep 0.1; done
+"$mg" run dashboard --router "$router" --config "$data/demo.toml" --credentials "$creds" \
+    --port "$dashboard_port" 2>"$data/dashboard.log" &
+pids+=($!)
 cat >&2 <<EOT
-MeshGuard demo on $router (rig1): plant, allocator, controller and monitor.
-There is no web dashboard yet; watch the bus instead, from another terminal:
-  $mg status                         # who is up
-  $mg echo control/state --count 3   # the controller converging
-  $mg echo monitor/metrics --count 1 # condition indicators
-  $mg alerts --history               # stored alerts
+MeshGuard demo on $router (rig1): plant, allocator, controller and monitor, access control on
+(credentials of this run: $creds).
+  dashboard:  http://127.0.0.1:$dashboard_port/   (its log: $data/dashboard.log)
+From another terminal:
+  $mg status --router $router --credentials $creds
+  $mg echo control/state --count 3 --router $router --credentials $creds
+  $mg alerts --history --router $router --credentials $creds
 Following alerts below (the crack appears at revolution 30, i.e. after 3 s). Ctrl-C stops.
 EOT
-"$mg" alerts --router "$router" &
+"$mg" alerts --router "$router" --credentials "$creds" &
 pids+=($!)
 wait "${pids[0]}"
