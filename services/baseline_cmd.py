@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.daq_options import add_daq_options, replay_from_args
+from services.daq_options import add_daq_options, replay_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -29,8 +29,8 @@ from typing import Any, TypeAlias
 from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
 from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
-from common.daq_options import add_daq_options
 from services import baseline_cmd, credentials_cmd, export, figures, notify, record, router
+from services.daq_options import add_daq_options
 
 EXAMPLES = """\
 examples:
@@ -313,9 +313,9 @@ def run_plant(args: argparse.Namespace) -> int:
 
 
 def run_daq(args: argparse.Namespace) -> int:
-    from common.daq_options import replay_from_args
     from services.daq.service import check_rows
     from services.daq.service import run as run_service
+    from services.daq_options import replay_from_args
     from services.runtime import serve, setup_logging
 
     cfg = load_config(args)

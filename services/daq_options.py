@@ -13,11 +13,11 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from .config import Config
-from .recordings import OptionError, parse_channels
+from common.config import Config
+from common.recordings import OptionError, parse_channels
 
 if TYPE_CHECKING:  # the sensor node pulls in scipy: not at parser-building time
-    from .sensor_node import ReplayNode
+    from common.sensor_node import ReplayNode
 
 __all__ = ["DAQ_FLAGS", "add_daq_options", "daq_argv", "replay_from_args"]
 
@@ -81,7 +81,7 @@ def _scale(text: str | None) -> float | list[float] | None:
 def replay_from_args(args: argparse.Namespace, cfg: Config) -> ReplayNode:
     """Open ``args.source`` with the daq options (``RecordingError``/``OrderTrackingError``,
     both ``ValueError``, with one line)."""
-    from .sensor_node import Tracking, open_replay
+    from common.sensor_node import Tracking, open_replay
 
     if args.pulses_per_rev < 1:
         raise OptionError(f"--pulses-per-rev {args.pulses_per_rev}: must be ≥ 1")
