@@ -287,17 +287,26 @@ def test_a_forged_huge_seq_never_locks_the_real_publisher_out(
     connected(real, consumer)
     connected(forger, consumer)
     pub, forged = (b.publisher(keys.CONTROL_STATE, control=True) for b in (real, forger))
+    got: list[Received] = []  # two sessions' puts keep no order between them: each in turn
+
+    def then(n: int) -> None:
+        got.extend(received(consumer, inbox, stop, n))
+
     pub.send(AllocatorState, **state(rev=1))
+    then(1)
     forged.seq = 2**62  # seq 2⁶² of the forger's own epoch …
     forged.send(AllocatorState, **state(rev=2, watchdog=True))
+    then(1)
     for rev in (3, 4):
         pub.send(AllocatorState, **state(rev=rev))  # … and the real publisher carries on
+    then(2)
     forged.seq = 0  # the forger's "restart" from seq 0 is stale: same epoch
     forged.send(AllocatorState, **state(rev=5, watchdog=True))
     replay = forger.publisher(keys.CONTROL_STATE, control=True)
     replay.epoch = real.epoch  # seq 0 of the real publisher's epoch, replayed: stale
     replay.send(AllocatorState, **state(rev=6, watchdog=True))
-    decoded = [inbox.decode(item, AllocatorState) for item in received(consumer, inbox, stop, 6)]
+    then(2)
+    decoded = [inbox.decode(item, AllocatorState) for item in got]
     accepted = [(s.epoch == real.epoch, s.rev) for s in decoded if s is not None]
     assert sorted(accepted) == [(False, 2), (True, 1), (True, 3), (True, 4)]
     assert dict(inbox.rejects.counts) == {"stale": 2} and inbox.seq.gaps == 0

@@ -1,7 +1,7 @@
 """The DAQ bridge: a recording replayed as the rig's sensor node (``meshguard run daq``).
 
 Behind the sensor-node interface (common/sensor_node.py ``ReplayNode``, opened with the daq
-options of common/daq_options.py): publishes ``sensor/accel`` blocks with the sensor-stream
+options of services/daq_options.py): publishes ``sensor/accel`` blocks with the sensor-stream
 QoS (DROP, like the plant), answers ``sensor/info``, declares ``alive/daq``; paced at
 ``--speed`` × real time by the plant's :class:`common.pacing.Pacer` (0: unpaced). The drives
 it receives are validated, logged and counted, and applied to nothing (a replay has no
