@@ -17,7 +17,7 @@ from common import keys
 from common.bus import Inbox
 from common.messages import SampleBlock, decode
 from common.run_file import GAPS_CHANNEL, SUMMARY_METADATA, RunFileError, read_run
-from tests.conftest import Spawn, wait_alive
+from tests.conftest import SessionAs, Spawn, wait_alive
 
 
 def _stop(proc: object) -> None:
@@ -78,19 +78,22 @@ def test_record_writes_exact_payloads_and_a_valid_summary(
     assert times == sorted(times) and abs(times[-1] / 1e9 - time.time()) < 60
 
 
-def test_record_writes_gaps_down(router: str, client: zenoh.Session, spawn: Spawn,
-                                 tmp_path: Path) -> None:
+def test_record_writes_gaps_down(router: str, client: zenoh.Session, session_as: SessionAs,
+                                 spawn: Spawn, tmp_path: Path) -> None:
     out = tmp_path / "gaps.mcap"
     rec = spawn("record", "--router", router, "--rig", "rig1", "--out", str(out),
                 "--topics", "sensor/accel")
     wait_alive(client, "rig1", "record")
-    pub = client.declare_publisher(keys.topic("rig1", keys.SENSOR_ACCEL))
+    # as the sensor node: the only identity the router lets put sensor/accel
+    sensor = session_as("sensor")
+    key = keys.topic("rig1", keys.SENSOR_ACCEL)
+
     samples = np.zeros((3, 64))
     sent = [(0, 0), (1, 64), (3, 192), (4, 320)]  # seq 2 lost; then 64 samples skipped
     for seq, first in sent:
         if seq == 4:
-            pub.put(b"\x00forged")
-        pub.put(SampleBlock(rig="rig1", seq=seq, first_index=first, fs_hz=5120.0,
+            sensor.put(key, b"\x00forged")
+        sensor.put(key, SampleBlock(rig="rig1", seq=seq, first_index=first, fs_hz=5120.0,
                             samples_per_rev=512, angle_rad=0.0, samples=samples).encode())
     log = tmp_path / "proc0.log"  # the recorder's stderr: it logs every gap it writes
     wait_for(lambda: "expected 256, got 320" in log.read_text(), 20, "the last gap")

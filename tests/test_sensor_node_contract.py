@@ -21,7 +21,7 @@ from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode, deco
 from common.run_file import read_run
 from common.sensor_node import PlantNode, Tracking, open_replay
 from services.record import RunWriter
-from tests.conftest import Spawn, wait_alive
+from tests.conftest import SessionAs, Spawn, wait_alive
 from tests.test_order_tracking import FS, TEETH, gear_signal, wander, write
 from tests.test_record import wait_for
 
@@ -71,8 +71,8 @@ def sensor_info(client: zenoh.Session) -> SensorInfo:
 
 
 @pytest.mark.parametrize("args", NODES.values(), ids=NODES.keys())
-def test_contract(router: str, client: zenoh.Session, spawn: Spawn, tmp_path: Path,
-                  args: Callable[[Path], tuple[str, ...]]) -> None:
+def test_contract(router: str, client: zenoh.Session, session_as: SessionAs, spawn: Spawn,
+                  tmp_path: Path, args: Callable[[Path], tuple[str, ...]]) -> None:
     inbox = Inbox("test", maxsize=100000)
     client.declare_subscriber(keys.topic(RIG, keys.SENSOR_ACCEL), inbox.callback)
     argv = args(tmp_path)
@@ -83,7 +83,8 @@ def test_contract(router: str, client: zenoh.Session, spawn: Spawn, tmp_path: Pa
     assert info.source == service and info.samples_per_rev == 512 and info.speed_rpm > 0
     drive = ActuatorDrive(rig=RIG, seq=0, rev=10_000, forces=np.zeros((3, 512)),
                           command_seq=-1)
-    client.declare_publisher(keys.topic(RIG, keys.ACTUATOR_DRIVE)).put(drive.encode())
+    # as the allocator: the only identity the router lets put a drive
+    session_as("allocator").put(keys.topic(RIG, keys.ACTUATOR_DRIVE), drive.encode())
     blocks: list[SampleBlock] = []
 
     def enough() -> bool:
