@@ -274,23 +274,34 @@ class QueryInbox:
 class SampleInbox(Inbox):
     """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
 
-    A block with another number of rows than ``channels`` (the three tangential
-    accelerometers, for the controller's and the monitor's fusion) is rejected and counted
-    (reason ``channels``). A block of another epoch than the last one (the sensor node
-    restarted, its indices counting from 0 again) starts the assembly afresh
+    A block with another number of rows than ``channels`` is rejected and counted (reason
+    ``channels``); with ``channels=None`` the first block of each stream (epoch) fixes its
+    rows (1–16, :attr:`stream_channels`) and a later block of that stream with other rows is
+    rejected. A block of another epoch than the last one (the sensor node restarted, its
+    indices counting from 0 again, perhaps with other channels) starts the assembly afresh
     (:func:`revolution.restart`, counted in ``restarts``) instead of being ignored until it
-    passes the old index.
+    passes the old index; a consumer that reads rows by name asks ``sensor/info`` again then.
     """
 
     def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096, *,
-                 channels: int = 3) -> None:
+                 channels: int | None = 3) -> None:
         super().__init__(service, maxsize)
         self.samples_per_rev = samples_per_rev
-        self.channels = channels  # rows a block must have (reason "channels" otherwise)
-        self.assembler = AssemblerState(samples_per_rev, channels)
+        self.channels = channels  # rows a block must have (None: those of its stream)
+        self.assembler = AssemblerState(samples_per_rev, channels or 1)
         self.last_block_samples = 0
         self.epoch: int | None = None  # of the stream being assembled
         self.restarts = 0
+
+    @property
+    def stream_channels(self) -> int:
+        """Rows of the blocks of the stream being assembled."""
+        return self.assembler.channels
+
+    def _reject_rows(self, rows: int) -> list[Revolution]:
+        self.rejects.add("channels", f"a block of {rows} rows; "
+                                     f"{self.channels or self.stream_channels} expected")
+        return []
 
     def backlog_samples(self) -> int:
         """Samples waiting in the queue (approximate: block size from the last block)."""
@@ -316,18 +327,18 @@ class SampleInbox(Inbox):
             self.rejects.add("value", f"samples_per_rev {block.samples_per_rev}, configured "
                                       f"{self.samples_per_rev}")
             return []
-        if block.channels != self.channels:
-            self.rejects.add("channels", f"a block of {block.channels} rows; {self.channels} "
-                                         f"expected")
-            return []
         if block.epoch != self.epoch:
+            if self.channels is not None and block.channels != self.channels:
+                return self._reject_rows(block.channels)
             if self.epoch is not None:
                 self.restarts += 1
                 log.info("%s: a new sensor stream (epoch %x after %x): revolutions are "
                          "assembled afresh from index %d", self.rejects.service, block.epoch,
                          self.epoch, block.first_index)
-                self.assembler = restart(self.assembler)
+            self.assembler = restart(self.assembler, channels=block.channels)
             self.epoch = block.epoch
+        elif block.channels != self.stream_channels:
+            return self._reject_rows(block.channels)
         self.last_block_samples = block.n
         return feed(self.assembler, block.first_index, block.angle_rad, block.samples)
 

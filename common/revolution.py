@@ -36,10 +36,11 @@ class AssemblerState:
     dropped: int = 0  # revolutions that can no longer be completed (samples lost)
 
 
-def restart(state: AssemblerState) -> AssemblerState:
+def restart(state: AssemblerState, *, channels: int | None = None) -> AssemblerState:
     """The state for a new stream (the sensor node restarted: its indices count from 0
-    again): the partial revolutions are dropped (counted), numbering starts afresh."""
-    return AssemblerState(state.samples_per_rev, state.channels,
+    again), of ``channels`` rows (default: as before): the partial revolutions are dropped
+    (counted), numbering starts afresh."""
+    return AssemblerState(state.samples_per_rev, channels or state.channels,
                           dropped=state.dropped + len(state.partial))
 
 

@@ -1137,3 +1137,16 @@ def test_a_block_without_three_rows_is_counted_not_assembled() -> None:
     block = dataclasses.replace(_block(0), first_index=0, samples=np.ones((1, 512)))
     [rev] = one_row.revolutions_of(_received(block))
     assert rev.samples.shape == (1, 512) and one_row.rejects.total == 0
+
+
+def test_an_inbox_of_any_rows_takes_each_streams_rows_from_its_first_block() -> None:
+    inbox = SampleInbox("test", samples_per_rev=512, channels=None)
+    four = dataclasses.replace(_block(0), first_index=0, samples=np.ones((4, 512)))
+    [rev] = inbox.revolutions_of(_received(four))
+    assert rev.samples.shape == (4, 512) and inbox.stream_channels == 4
+    two = dataclasses.replace(four, seq=1, first_index=512, samples=np.ones((2, 512)))
+    assert inbox.revolutions_of(_received(two)) == []  # same stream, other rows
+    assert dict(inbox.rejects.counts) == {"channels": 1}
+    restarted = dataclasses.replace(two, epoch=four.epoch + 1, seq=0, first_index=0)
+    [rev] = inbox.revolutions_of(_received(restarted))  # a new stream may have other rows
+    assert rev.samples.shape == (2, 512) and inbox.restarts == 1
