@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # `make demo`: the whole system on an embedded zenoh router, in the foreground (Ctrl-C stops).
 # A cracked gear whose crack appears at revolution 30, adaptive control from revolution 10,
-# paced at real time; the web dashboard on http://127.0.0.1:8080/, the fault alerts printed
-# as they come.
+# paced at real time; the web dashboard on http://127.0.0.1:8080/ and the Prometheus metrics on
+# :9464 (both started by `meshguard up`), the fault alerts printed as they come.
 set -euo pipefail
 venv=${1:-.venv}
 mg="$venv/bin/meshguard"
@@ -10,6 +10,7 @@ router="tcp/127.0.0.1:${MESHGUARD_PORT:-7447}"
 data=${MESHGUARD_DATA:-var/demo}
 creds="$data/credentials"  # `meshguard up` makes a fresh set here for its run
 dashboard_port=${MESHGUARD_DASHBOARD_PORT:-8080}
+exporter_port=${MESHGUARD_EXPORTER_PORT:-9464}
 rm -rf "$data" && mkdir -p "$data"
 printf '[monitor]\ndata_dir = "%s"\n' "$data" > "$data/demo.toml"
 pids=()
@@ -17,16 +18,16 @@ cleanup() { for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done;
 trap cleanup EXIT INT TERM
 "$mg" up --router "$router" --config "$data/demo.toml" --credentials "$creds" \
     --scenario "${MESHGUARD_SCENARIO:-cracked}" --fault-onset-rev 30 --control adaptive \
-    --control-start-rev 10 --noise 0.07 ${MESHGUARD_DEMO_REVS:+--revs "$MESHGUARD_DEMO_REVS"} &
+    --control-start-rev 10 --noise 0.07 ${MESHGUARD_DEMO_REVS:+--revs "$MESHGUARD_DEMO_REVS"} \
+    --dashboard-port "$dashboard_port" --exporter-port "$exporter_port" 2>"$data/services.log" &
 pids+=($!)
 for _ in $(seq 100); do [ -e "$creds/viewer.json" ] && break; sleep 0.1; done
-"$mg" run dashboard --router "$router" --config "$data/demo.toml" --credentials "$creds" \
-    --port "$dashboard_port" 2>"$data/dashboard.log" &
-pids+=($!)
 cat >&2 <<EOT
 MeshGuard demo on $router (rig1): plant, allocator, controller and monitor, access control on
 (credentials of this run: $creds).
-  dashboard:  http://127.0.0.1:$dashboard_port/   (its log: $data/dashboard.log)
+  dashboard:  http://127.0.0.1:$dashboard_port/
+  metrics:    http://127.0.0.1:$exporter_port/metrics   (Prometheus)
+  the services' log: $data/services.log
 From another terminal:
   $mg status --router $router --credentials $creds
   $mg echo control/state --count 3 --router $router --credentials $creds
@@ -35,4 +36,10 @@ Following alerts below (the crack appears at revolution 30, i.e. after 3 s). Ctr
 EOT
 "$mg" alerts --router "$router" --credentials "$creds" &
 pids+=($!)
-wait "${pids[0]}"
+status=0
+wait "${pids[0]}" || status=$?
+if [ "$status" -ne 0 ]; then
+    echo "meshguard up ended with exit status $status; the end of $data/services.log:" >&2
+    tail -n 5 "$data/services.log" >&2
+fi
+exit "$status"

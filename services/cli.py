@@ -30,7 +30,7 @@ from common import config as config_mod
 from common.config import SCENARIOS, Config, ConfigError
 from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
 from services import baseline_cmd, credentials_cmd, export, figures, notify, record, router
-from services.daq_options import add_daq_options
+from services.daq_options import add_daq_options, daq_argv
 
 EXAMPLES = """\
 examples:
@@ -150,21 +150,49 @@ def _add_run(sub: Subparsers) -> None:
         svc.set_defaults(handler=run_web)
 
 
+UP_EXAMPLES = """\
+examples:
+  meshguard up --control adaptive --control-start-rev 10      # the simulated gear
+  meshguard up --scenario cracked --fault-onset-rev 30 --revs 200 --speed 0 --lockstep
+  meshguard up --source csv:run.csv.gz --fs-hz 12800 --mesh-order 32 --shaft-rpm 1785 \\
+      --control off --speed 0                                  # a recording, via the DAQ bridge
+  meshguard up --rigs 4 --no-dashboard
+"""
+
+
 def _add_up(sub: Subparsers) -> None:
     up = sub.add_parser(
         "up", help="start a router and every service as child processes",
-        description="Start a zenoh router and plant, allocator, controller and monitor as "
-                    "separate processes on loopback; print a line per service when it is up; "
-                    "stop after --revs or on Ctrl-C/SIGTERM (exit 0).")
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=UP_EXAMPLES,
+        description="Start a zenoh router and, per rig, a sensor node (the simulated plant, "
+                    "or with --source the DAQ bridge), the allocator, the controller and the "
+                    "monitor, plus one web dashboard and one Prometheus exporter, as separate "
+                    "processes on loopback; print a line per service when it is up (with the "
+                    "web URLs); stop when the sensor nodes are done (after --revs, or at the "
+                    "end of --source) and the others have drained, or on Ctrl-C/SIGTERM "
+                    "(exit 0).")
     _common(up)
     _model_options(up)
     _control_options(up, flag="--control")
     up.add_argument("--speed", type=float, default=1.0,
-                    help="plant pace, × real time; 0 = unpaced (1)")
+                    help="sensor-node pace, × real time; 0 = unpaced (plant) / as fast as the "
+                         "consumers take it (DAQ bridge) (1)")
     up.add_argument("--lockstep", action="store_true", help="plant waits for each drive")
     up.add_argument("--revs", type=int, help="stop everything after N plant revolutions")
     up.add_argument("--rigs", type=int, metavar="N", help="run N rigs, rig1 … rigN, on the "
-                    "one router (a plant, allocator, controller and monitor each)")
+                    "one router (a sensor node, allocator, controller and monitor each)")
+    up.add_argument("--fresh-baseline", action="store_true",
+                    help="the monitors learn their baseline afresh in this run, ignoring any "
+                         "stored by an earlier run")
+    for name, port in (("dashboard", 8080), ("exporter", 9464)):
+        up.add_argument(f"--no-{name}", action="store_true", help=f"do not start the {name}")
+        up.add_argument(f"--{name}-port", type=int, metavar="PORT",
+                        help=f"the {name}'s HTTP port (config bus.{name}_port: {port})")
+    daq = up.add_argument_group(
+        "DAQ bridge (--source: a recording or live hardware in place of the simulated plant; "
+        "see meshguard run daq --help)")
+    add_daq_options(daq, source_required=False, pacing=False)
+    daq.add_argument("--loop", action="store_true", help="replay the source over and over")
     up.set_defaults(handler=cmd_up)
 
 
@@ -398,9 +426,13 @@ def _passthrough(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
         value = getattr(args, dest, None)
         if value is True:
             out.append(flag)
-        elif value not in (None, False):
+        elif value is not None and value is not False:  # 0 is a value (0 == False)
             out += [flag, str(value)]
     return out
+
+
+PLANT_FLAGS = {"scenario": "--scenario", "fault_onset_rev": "--fault-onset-rev",
+               "noise": "--noise", "seed": "--seed", "lockstep": "--lockstep", "revs": "--revs"}
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -414,19 +446,36 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     if args.rigs is not None and (args.rigs < 1 or args.rig):
         raise ConfigError(f"--rigs {args.rigs}: must be ≥ 1, and not with --rig")
-    setup_logging("up")
     common = ["--router", cfg.bus.router_endpoint,
               *(["--config", args.config] if args.config else [])]
-    plant = _passthrough(args, {"scenario": "--scenario", "fault_onset_rev": "--fault-onset-rev",
-                                "noise": "--noise", "seed": "--seed", "speed": "--speed",
-                                "lockstep": "--lockstep", "revs": "--revs"})
-    controller = _passthrough(args, {"mode": "--mode", "control_start_rev": "--control-start-rev"})
-    argv = {"plant": ["run", "plant", *common, *plant],
-            "allocator": ["run", "allocator", *common],
-            "controller": ["run", "controller", *common, *controller],
-            "monitor": ["run", "monitor", *common]}
+    argv = {"allocator": ["run", "allocator", *common],
+            "controller": ["run", "controller", *common, *_passthrough(
+                args, {"mode": "--mode", "control_start_rev": "--control-start-rev"})],
+            "monitor": ["run", "monitor", *common,
+                        *_passthrough(args, {"fresh_baseline": "--fresh-baseline"})]}
+    if args.source is None:
+        argv["plant"] = ["run", "plant", *common, "--speed", str(args.speed),
+                         *_passthrough(args, PLANT_FLAGS)]
+    else:
+        plant_only = [flag for flag in _passthrough(args, PLANT_FLAGS) if flag in
+                      PLANT_FLAGS.values()]
+        if plant_only:
+            raise ConfigError(f"{', '.join(plant_only)}: options of the simulated plant, not "
+                              f"of --source")
+        argv["daq"] = ["run", "daq", *common, *daq_argv(args)]
+    web_urls = {}
+    for name in ("dashboard", "exporter"):
+        if getattr(args, f"no_{name}"):
+            continue
+        port = getattr(args, f"{name}_port") or getattr(cfg.bus, f"{name}_port")
+        if not 1 <= port <= 65535:
+            raise ConfigError(f"--{name}-port {port}: a TCP port, 1–65535")
+        argv[name] = ["run", name, *common, "--port", str(port)]
+        web_urls[name] = ("127.0.0.1", port, f"http://127.0.0.1:{port}/"
+                          + ("metrics" if name == "exporter" else ""))
+    setup_logging("up")
     rigs = [cfg.rig] if args.rigs is None else [f"rig{i}" for i in range(1, args.rigs + 1)]
-    return up.run(cfg.bus.router_endpoint, rigs, argv,
+    return up.run(cfg.bus.router_endpoint, rigs, argv, web_urls=web_urls,
                   credentials=credentials_cmd.directory(args))
 
 

@@ -31,7 +31,7 @@ DAQ_FLAGS = {"source": "--source", "fs_hz": "--fs-hz", "channels": "--channels",
              "shaft_rpm": "--shaft-rpm", "speed": "--speed", "loop": "--loop"}
 
 
-def add_daq_options(p: argparse.ArgumentParser, *, source_required: bool = True,
+def add_daq_options(p: argparse._ActionsContainer, *, source_required: bool = True,
                     pacing: bool = True) -> None:
     """Add ``--source`` and the daq options to ``p`` (``pacing``: ``--speed`` and
     ``--loop``, for the commands that stream)."""
@@ -105,7 +105,7 @@ def daq_argv(args: argparse.Namespace, *, skip: Sequence[str] = ()) -> list[str]
     out: list[str] = []
     for dest, flag in DAQ_FLAGS.items():
         value = getattr(args, dest, None)
-        if dest in skip or value in (None, False):
+        if dest in skip or value is None or value is False:  # 0 is a value (0 == False)
             continue
         out += [flag] if value is True else [flag, str(value)]
     return out

@@ -2,8 +2,10 @@
 supervised.
 
 Children are ``meshguard router`` and ``meshguard run <service> --rig <rig>`` with the flags
-passed through; every rig gets a plant, an allocator, a controller and a monitor, all on the
-one router. What a user can rely on:
+passed through; every rig gets a sensor node (the simulated plant, or with ``--source`` the
+DAQ bridge replaying or reading it), an allocator, a controller and a monitor, all on the one
+router; the run gets one web dashboard and one Prometheus exporter for every rig (their URLs
+printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can rely on:
 
 - A fresh credential set for the run (common/credentials.py: a random password per identity,
   0600 files) is written to ``--credentials DIR`` (default ``$MESHGUARD_CREDENTIALS`` or
@@ -11,16 +13,22 @@ one router. What a user can rely on:
   get ``--credentials DIR``, and ``echo``/``alerts``/``status`` find it at the same default.
   A set ``up`` did not make (``meshguard credentials init``) is never replaced (exit 2).
 - A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
-  not start, and a program that is not a router on the port cannot make it hang. A port
-  taken while a dead router waits for its restart ends the run (exit 1).
+  not start, and a program that is not a router on the port cannot make it hang; likewise
+  the dashboard's and the exporter's HTTP ports. A port taken while a dead router waits for
+  its restart ends the run (exit 1).
 - Every child, the router included, is restarted when it dies, after an exponential back-off
   (:class:`RestartPolicy`); the reason (exit status or signal) is logged. A child that dies
-  more than ``per_minute`` times in a minute ends the run (exit 1). The services reconnect to
-  a restarted router by themselves.
+  more than ``per_minute`` times in a minute ends the run (exit 1); a child that exits with
+  status 2 (its options or configuration are wrong: it said why on stderr) is not restarted,
+  it ends the run (exit 2). The services reconnect to a restarted router by themselves.
 - The children die with ``up``, even on ``kill -9`` (own process group, parent-death signal:
   :mod:`services.procs`).
-- The plants finishing their ``--revs`` end the run. Ctrl-C / SIGTERM stop the services, then
-  the router (SIGTERM, 10 s, SIGKILL); exit 0. A second Ctrl-C kills every child at once.
+- The sensor nodes finishing (the plants after ``--revs``, the DAQ bridges at the end of a
+  replay) end the run once the others have drained what was published: when no
+  ``control/*`` or ``monitor/*`` message has come for ``DRAIN_QUIET_S`` (at most
+  ``DRAIN_MAX_S``); then every service stops, exit 0. Ctrl-C / SIGTERM stop the services,
+  then the router (SIGTERM, 10 s, SIGKILL); exit 0. A second Ctrl-C kills every child at
+  once.
 
 ``meshguard status`` lists the live services of each rig from their liveliness tokens.
 """
@@ -49,10 +57,15 @@ from services import procs
 from services.runtime import graceful_stop
 
 log = logging.getLogger("meshguard.up")
-SERVICES = ("allocator", "controller", "monitor", "plant")  # started in this order
+CONSUMERS = ("allocator", "controller", "monitor")  # per rig, started before its sensor node
+SENSOR_NODES = ("plant", "daq")
+WEB = ("dashboard", "exporter")  # once per run, every rig
 ROUTER_START_S = 20.0
 SERVICES_START_S = 30.0
 POLL_S = 0.05
+DRAIN_QUIET_S = 2.0  # no control/monitor message for this long: the consumers are done
+DRAIN_MAX_S = 60.0
+BAD_CONFIG = 2  # a child's exit status for wrong options or configuration (services/cli.py)
 
 
 @dataclass(frozen=True)
@@ -80,13 +93,19 @@ class Child:
     rig: str | None
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
+    shows: str | None = None  # a web service: the rig it shows first (and holds its token on)
     restarts: list[float] = field(default_factory=list)
     restart_at: float | None = None
-    done: bool = False  # finished by itself with status 0 (a plant after --revs)
+    done: bool = False  # finished by itself with status 0 (a sensor node at its end)
 
     @property
     def label(self) -> str:
         return self.service if self.rig is None else f"{self.service} of rig {self.rig}"
+
+    @property
+    def token(self) -> tuple[str, str]:
+        """``(rig, service)`` of the liveliness token it declares once up."""
+        return (self.rig or self.shows or "", self.service)
 
     def start(self) -> None:
         self.proc = procs.start(self.argv)
@@ -105,9 +124,14 @@ class Supervisor:
     def children(self) -> list[Child]:
         return [self.router, *self.services]
 
+    @property
+    def sensor_nodes(self) -> list[Child]:
+        return [c for c in self.services if c.service in SENSOR_NODES]
+
     def step(self, now: float) -> int | None:
         """Restart children that are due, schedule restarts for those that died; an exit code
-        once the run is over (every plant done: 0; a child restarted too often: 1)."""
+        once the run is over (every sensor node done: 0; a child restarted too often: 1; a
+        child that refused its configuration: 2)."""
         for child in self.children:
             if child.done or child.proc is None:
                 continue
@@ -124,10 +148,15 @@ class Supervisor:
             code = child.proc.poll()
             if code is None:
                 continue
-            if code == 0 and child.service == "plant":
-                log.info("plant finished its revolutions (rig %s)", child.rig)
+            if code == 0 and child.service in SENSOR_NODES:
+                log.info("%s finished %s", child.label, "its revolutions"
+                         if child.service == "plant" else "its source")
                 child.done = True
                 continue
+            if code == BAD_CONFIG:
+                log.error("%s refused its options or configuration (exit status 2, its "
+                          "error is above); not restarting it", child.label)
+                return BAD_CONFIG
             delay = self.policy.delay_s(child.restarts, now)
             if delay is None:
                 log.error("%s died (%s) after %d restarts within a minute; giving up",
@@ -136,16 +165,16 @@ class Supervisor:
             log.warning("%s died (%s); restarting in %g s", child.label,
                         procs.exit_reason(code), delay)
             child.restart_at = now + delay
-        plants = [c for c in self.services if c.service == "plant"]
-        if plants and all(c.done for c in plants):
-            log.info("every plant finished; stopping")
+        nodes = self.sensor_nodes
+        if nodes and all(c.done for c in nodes):
             return 0
         return None
 
     def stop(self) -> None:
-        """Services first (SIGTERM together, 10 s, SIGKILL), then the router."""
-        for group in ([c for c in self.services if c.service == "plant"],
-                      [c for c in self.services if c.service != "plant"], [self.router]):
+        """Sensor nodes first, then the other services (SIGTERM together, 10 s, SIGKILL),
+        then the router."""
+        nodes = self.sensor_nodes
+        for group in (nodes, [c for c in self.services if c not in nodes], [self.router]):
             for proc in procs.stop(c.proc for c in group if c.proc is not None):
                 log.warning("pid %d did not stop within %g s; killed", proc.pid,
                             procs.STOP_TIMEOUT_S)
@@ -159,21 +188,30 @@ class Supervisor:
 
 def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]],
          credentials: Path) -> tuple[Child, list[Child]]:
-    """The router and one child per (rig, service); ``service_argv[service]`` gets
-    ``--rig <rig>`` appended; every child gets ``--credentials <credentials>``."""
+    """The router, one child per (rig, service) for the rig services of ``service_argv``
+    (the consumers, then ``plant`` or ``daq``), and one per run for its web services
+    (``dashboard``, ``exporter``: ``--rig`` is the rig they show first).
+    ``service_argv[service]`` gets ``--rig <rig>`` appended; every child gets
+    ``--credentials <credentials>``."""
     creds = ["--credentials", str(credentials)]
     router = Child("router", None, ["router", "--listen", endpoint, *creds])
+    per_rig = [n for n in (*CONSUMERS, *SENSOR_NODES) if n in service_argv]
     services = [Child(name, rig, [*service_argv[name], "--rig", rig, *creds])
-                for name in SERVICES for rig in rigs]
+                for name in per_rig for rig in rigs]
+    services += [Child(name, None, [*service_argv[name], "--rig", rigs[0], *creds],
+                       shows=rigs[0]) for name in WEB if name in service_argv]
     return router, services
 
 
 def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], *,
-        credentials: Path, policy: RestartPolicy = RestartPolicy()) -> int:
-    """Run the router and every rig's services until the plants are done or a signal stops
-    it, with a fresh credential set for this run in ``credentials`` (printed; never replacing
-    a set ``up`` did not make). Raises :class:`ConfigError` (exit 2) if the router's port is
-    taken or ``credentials`` holds another set."""
+        credentials: Path, web_urls: dict[str, tuple[str, int, str]] | None = None,
+        policy: RestartPolicy = RestartPolicy()) -> int:
+    """Run the router and every rig's services until the sensor nodes are done or a signal
+    stops it, with a fresh credential set for this run in ``credentials`` (printed; never
+    replacing a set ``up`` did not make). ``web_urls[service] = (host, port, url)`` for each
+    web service of ``service_argv``: its port is checked, its URL printed once it is up.
+    Raises :class:`ConfigError` (exit 2) if a port is taken or ``credentials`` holds
+    another set."""
     try:
         _, host, port = parse_endpoint(endpoint)
     except EndpointError as exc:
@@ -182,6 +220,11 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
         raise ConfigError(f"{endpoint}: port {port} is taken (another router or another "
                           f"program listens there); choose a free one with --router "
                           f"tcp/{host}:PORT")
+    web_urls = web_urls or {}
+    for service, (web_host, web_port, _) in web_urls.items():
+        if not procs.port_is_free(web_host, web_port):
+            raise ConfigError(f"the {service}'s port {web_port} is taken; choose another with "
+                              f"--{service}-port PORT, or leave it out with --no-{service}")
     credentials = Path(credentials).resolve()  # the children run in the repository root
     credentials_mod.init_for_run(credentials)
     print(f"credentials: {credentials}", flush=True)
@@ -189,12 +232,14 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
     sup = Supervisor(router, services, policy, (host, port))
     with graceful_stop(on_force=sup.kill) as stop:
         try:
-            return _run(sup, endpoint, credentials, stop)
+            return _run(sup, endpoint, credentials, stop,
+                        {name: url for name, (_, _, url) in web_urls.items()})
         finally:
             sup.stop()
 
 
-def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Event) -> int:
+def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Event,
+         urls: dict[str, str]) -> int:
     router = sup.router
     router.start()
     assert router.proc is not None
@@ -210,38 +255,64 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
     print(f"router up: {endpoint} (pid {proc.pid})", flush=True)
     announce: queue.Queue[str] = queue.Queue()
     seen: set[str] = set()
+    activity = [time.monotonic()]  # when the last control/monitor message came
 
     def on_token(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         if sample.kind == zenoh.SampleKind.PUT and key not in seen:
             seen.add(key)
             rig, service, pid = keys.parse_alive(key)
-            announce.put(f"{service} up: rig {rig} (pid {pid})")
+            where = f"{urls[service]}" if service in urls else f"rig {rig}"
+            announce.put(f"{service} up: {where} (pid {pid})")
+
+    def on_output(_: zenoh.Sample) -> None:
+        activity[0] = time.monotonic()
 
     with open_client(lambda ms: client_config_for(credentials, "up", endpoint,
                                                   connect_timeout_ms=ms),
                      endpoint, timeout_s=ROUTER_START_S, stop=stop, log=log) as session:
         session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
+        for topic in ("control/**", "monitor/**"):
+            session.declare_subscriber(keys.topic("*", topic), on_output)
         # the sensor nodes last, once the others listen, so no one misses revolution 0
-        others = [c for c in sup.services if c.service != "plant"]
+        nodes = sup.sensor_nodes
+        others = [c for c in sup.services if c not in nodes]
         for child in others:
             child.start()
-        missing = procs.wait_alive(session, {(str(c.rig), c.service) for c in others},
+        missing = procs.wait_alive(session, {c.token for c in others},
                                    timeout_s=SERVICES_START_S, stop=stop)
         if missing:
-            log.warning("not up after %g s: %s; starting the plants anyway", SERVICES_START_S,
+            log.warning("not up after %g s: %s; starting the sensor nodes anyway",
+                        SERVICES_START_S,
                         ", ".join(f"{s} of rig {r}" for r, s in sorted(missing)))
-        for child in sup.services:
-            if child.service == "plant":
-                child.start()
+        for child in nodes:
+            child.start()
         while not stop.is_set():
             while not announce.empty():
                 print(announce.get_nowait(), flush=True)
             code = sup.step(time.monotonic())
+            if code == 0:
+                _drain(activity, stop)
             if code is not None:
                 return code
             stop.wait(POLL_S)
     return 0
+
+
+def _drain(activity: list[float], stop: threading.Event) -> None:
+    """Wait until no control/monitor message came for ``DRAIN_QUIET_S`` (the consumers have
+    handled the last revolutions), at most ``DRAIN_MAX_S``, or ``stop``."""
+    log.info("every sensor node finished; waiting for the others to drain what it published")
+    deadline = time.monotonic() + DRAIN_MAX_S
+    while not stop.is_set():
+        now = time.monotonic()
+        if now - activity[0] >= DRAIN_QUIET_S:
+            log.info("drained; stopping every service")
+            return
+        if now >= deadline:
+            log.warning("still busy after %g s; stopping every service anyway", DRAIN_MAX_S)
+            return
+        stop.wait(min(POLL_S * 4, DRAIN_QUIET_S - (now - activity[0])))
 
 
 def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,

@@ -65,6 +65,9 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     (["sim", "--out", "/missing/dir/x.npz"], "--out /missing/dir/x.npz: no directory"),
     (["up", "--rigs", "0"], "--rigs 0: must be ≥ 1"),
     (["up", "--rigs", "2", "--rig", "bench"], "not with --rig"),
+    (["up", "--source", "csv:x.csv", "--revs", "5", "--seed", "0"],
+     "--seed, --revs: options of the simulated plant, not of --source"),
+    (["up", "--dashboard-port", "70000"], "--dashboard-port 70000: a TCP port"),
 ])
 def test_bad_input_exits_2_with_a_message(args: list[str], message: str) -> None:
     proc = run_cli(*args)

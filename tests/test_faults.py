@@ -59,7 +59,8 @@ class Up:
         self.log = tmp_path / "up.log"
         with open(self.log, "w") as log:
             self.proc = procs.start(["up", "--router", self.endpoint, "--config",
-                                     up_config(tmp_path), *args],
+                                     up_config(tmp_path), "--no-dashboard", "--no-exporter",
+                                     *args],
                                     stdout=subprocess.PIPE, stderr=log, text=True)
         self.lines: list[str] = []
         self.seen_restarts: set[int] = set()
