@@ -107,6 +107,9 @@ class PlantConfig:
     fault_onset_rev: int = _num(0, 0, 10**9, "healthy before this revolution, faulty from it")
     lockstep_timeout_s: float = _num(2.0, 0.01, 600.0, "wait for a revolution's drive")
     lockstep_start_timeout_s: float = _num(30.0, 0.1, 3600.0, "wait for the first drive")
+    sensors: tuple[int, ...] = field(default=(0, 1, 2), metadata={
+        "range": (0, 2), "doc": "which of the three tangential accelerometers the simulated "
+                                "bench has (rows published, e.g. [0]: one sensor, no fusion)"})
 
 
 @dataclass(frozen=True)
@@ -128,6 +131,12 @@ class ControllerConfig:
     path_phase_error_deg: float = _num(0.0, -180.0, 180.0, "deliberate error of the initial "
                                        "secondary-path estimate (robustness tests)")
     divergence_revs: int = _num(5, 2, 1000, "rising-cost revolutions that mean divergence")
+    error_channel: str = field(default="", metadata={
+        "doc": "sensor channel to cancel when the stream has no three tangential sensors to "
+               "fuse (its secondary path is then measured: probe, identification)"})
+    probe_force_n: float = _num(50.0, 0.001, 1e6, "probe amplitude per order while the path "
+                                "to error_channel is measured")
+    probe_hold_revs: int = _num(2, 2, 1000, "revolutions each probe value is held")
 
 
 @dataclass(frozen=True)
@@ -189,6 +198,9 @@ class Config:
                 f"monitor.window_samples = {self.monitor.window_samples}: must be a whole "
                 f"number of revolutions (a multiple of gear.samples_per_rev = "
                 f"{self.gear.samples_per_rev})")
+        if len(set(self.plant.sensors)) != len(self.plant.sensors):
+            raise ConfigError(f"plant.sensors = {list(self.plant.sensors)}: a sensor is "
+                              f"listed twice")
         nyquist = self.gear.samples_per_rev // 2
         for order in self.controller.orders:
             if order >= nyquist:

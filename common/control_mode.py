@@ -11,13 +11,17 @@ command came from and the command C (N, complex per order, eq. 4.4), to apply fr
   divergence detector is armed on the first adaptive revolution, with a cost floor of
   ``cost_floor_ratio`` times that revolution's cost (the cost without control), so that a
   converging loop's ringing never trips it;
+- ``identify`` — with a :class:`~common.path_probe.PathProbe` (an error channel whose
+  secondary path no model gives): before the first adaptive revolution the probe's commands
+  measure the path; ``adaptive`` then starts from that estimate. A probe whose revolutions
+  were lost starts over;
 - ``safe`` — latched once the detector trips (cost rising, or the command at the force
   limit): zero command, adaptation frozen (:meth:`HarmonicController.safe`).
 
 The allocator's watchdog (:meth:`ControlModePolicy.on_watchdog`): when it zeroes the drive,
 what the controller believes it applied is no longer what the gear gets, so the adaptation
 restarts from a zero command, keeping the path estimate, instead of winding up against a
-drive that is not there.
+drive that is not there (a probe under way starts over: its revolutions were not driven).
 """
 
 from __future__ import annotations
@@ -29,10 +33,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import harmonic_control as hc
+from .messages import Mode
+from .path_probe import PathProbe, ProbeState
 
 ComplexArray = NDArray[np.complex128]
 ConfiguredMode = Literal["off", "fixed", "adaptive"]
-Mode = Literal["off", "fixed", "adaptive", "safe"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,12 @@ class ControlModeState:
     """The allocator's watchdog had zeroed the drive at its last report."""
     restarts: int = 0
     """Adaptations restarted from zero after the watchdog."""
+    probe: ProbeState | None = None
+    """The path probe under way (None: not started, or done)."""
+    identified: bool = False
+    """The path estimate came from the probe (always False without one)."""
+    probe_retries: int = 0
+    """Probes started over (revolutions lost, or no estimate)."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,9 @@ class ControlModePolicy:
         Consecutive revolutions of rising cost (or at the limit) that mean divergence.
     cost_floor_ratio : float
         The detector's cost floor over the first adaptive revolution's cost.
+    probe : PathProbe or None
+        Measure the secondary path before adapting (``identify``); None: the path estimate
+        given to :meth:`initial_state` is trusted.
     """
 
     law: hc.HarmonicController
@@ -82,6 +96,7 @@ class ControlModePolicy:
     force_limit_n: float
     divergence_revs: int = 5
     cost_floor_ratio: float = 2.0
+    probe: PathProbe | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("off", "fixed", "adaptive"):
@@ -102,12 +117,29 @@ class ControlModePolicy:
         return ControlModeState(law=self.law.initial_state(g_hat))
 
     def mode_for(self, state: ControlModeState, rev: int) -> Mode:
-        """The mode of the command computed after revolution ``rev``."""
+        """The mode of the command computed after revolution ``rev`` (``adaptive`` may still
+        become ``identify`` in :meth:`update`)."""
         if state.diverged:
             return "safe"
         if rev < self.start_rev:
             return "off"
         return self.mode
+
+    def _identify(self, probe: PathProbe, state: ControlModeState, rev: int,
+                  error_coeffs: ArrayLike) -> tuple[ControlModeState, ComplexArray | None]:
+        """One probe revolution: the new state and the probe command after ``rev``, or None
+        for the command once the path is identified (the adaptive law takes over)."""
+        apply_from = rev + 1 + self.law.delay_revs
+        running = state.probe or probe.start(apply_from)
+        running = probe.observe(running, rev, error_coeffs)
+        if probe.finished(running, rev):
+            g_hat = probe.estimate(running)
+            if g_hat is not None:
+                return replace(state, law=self.law.initial_state(g_hat), probe=None,
+                               identified=True), None
+            running = probe.start(apply_from)
+            state = replace(state, probe_retries=state.probe_retries + 1)
+        return replace(state, probe=running), probe.command_for(running, apply_from)
 
     def update(self, state: ControlModeState, *, rev: int, error_coeffs: ArrayLike,
                cost: float) -> tuple[ControlModeState, Mode, ComplexArray]:
@@ -122,6 +154,10 @@ class ControlModePolicy:
             return state, mode, self.fixed_command_n
         if mode != "adaptive":
             return state, mode, np.zeros(len(self.law.orders), dtype=np.complex128)
+        if self.probe is not None and not state.identified:
+            state, probing = self._identify(self.probe, state, rev, error_coeffs)
+            if probing is not None:
+                return state, "identify", probing
         detector, watch = state.detector, state.watch
         if detector is None:
             detector = hc.DivergenceDetector(rise_revs=self.divergence_revs,
@@ -141,6 +177,6 @@ class ControlModePolicy:
         that it just did (and unless diverged), the adaptation restarts from a zero command
         with the path estimate kept."""
         if watchdog and not state.watchdog and not state.diverged:
-            return replace(state, law=self.law.initial_state(state.law.g_hat),
+            return replace(state, law=self.law.initial_state(state.law.g_hat), probe=None,
                            watchdog=True, restarts=state.restarts + 1)
         return replace(state, watchdog=watchdog)

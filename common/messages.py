@@ -41,6 +41,7 @@ import re
 import secrets
 import time
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, TypeVar, get_type_hints
 
@@ -57,7 +58,7 @@ MAX_SAMPLE_INDEX = 2**48  # sample indices (a block's revolution < 2**44)
 MAX_REV = 2**45  # every revolution field
 MAX_CHANNELS = 16  # rows of a sample block
 MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.max_force_n ≤ this)
-Mode = Literal["off", "fixed", "adaptive", "safe"]
+Mode = Literal["off", "fixed", "adaptive", "identify", "safe"]
 Severity = Literal["info", "warning", "alarm"]
 AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_saturation",
                     "watchdog", "indicator_excursion"]
@@ -708,14 +709,17 @@ class TfdFrame(Message):
             raise InvalidValue("image exceeds the float32 range it is sent in")
 
 
-def tangential_channels(count: int = 3) -> dict[str, Any]:
+def tangential_channels(count: int = 3, rows: Sequence[int] | None = None) -> dict[str, Any]:
     """The ``channel_*`` fields of :class:`SensorInfo` for ``count`` tangential accelerometers
-    on the gear, row i at θ − 2πi/count (the report's three: 0°, 240°, 120°), in m/s²."""
-    return {"channel_names": tuple(f"accel{i}" for i in range(count)),
-            "channel_mountings": ("gear_tangential",) * count,
-            "channel_angles_deg": (-360.0 * np.arange(count) / count) % 360.0,
-            "channel_units": ("m/s^2",) * count,
-            "channel_sensitivities": np.zeros(count)}
+    on the gear, sensor i at θ − 2πi/count (the report's three: 0°, 240°, 120°), in m/s²;
+    ``rows``: only those sensors, in that order (default: all)."""
+    rows = list(range(count)) if rows is None else list(rows)
+    angles = (-360.0 * np.arange(count) / count) % 360.0
+    return {"channel_names": tuple(f"accel{i}" for i in rows),
+            "channel_mountings": ("gear_tangential",) * len(rows),
+            "channel_angles_deg": angles[rows],
+            "channel_units": ("m/s^2",) * len(rows),
+            "channel_sensitivities": np.zeros(len(rows))}
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (

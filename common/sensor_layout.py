@@ -72,6 +72,19 @@ class SensorLayout:
                               f"{', '.join(self.names)})") from None
 
 
+def error_rows(layout: SensorLayout, error_channel: str) -> tuple[int, ...]:
+    """The rows the controller's error comes from: the three fusion rows when the stream
+    has them, else the row of ``error_channel``; :class:`LayoutError` when neither."""
+    fusion = layout.fusion_rows()
+    if fusion is not None:
+        return fusion
+    if not error_channel:
+        raise LayoutError(f"the sensor stream has no three tangential sensors 120° apart to "
+                          f"fuse (its channels: {', '.join(layout.names)}) and no "
+                          f"controller.error_channel is configured")
+    return (layout.row(error_channel),)
+
+
 def _equally_spaced(angles_deg: list[float]) -> bool:
     a = np.sort(np.mod(angles_deg, 360.0))
     gaps = np.diff(np.append(a, a[0] + 360.0))

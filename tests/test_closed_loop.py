@@ -211,3 +211,40 @@ def test_controller_restarts_from_zero_after_the_allocators_watchdog(
     restarted = [r for r in range(31, revs) if rec.force_amplitude(r, 16) < 0.5 * ALPHA_F]
     assert restarted, "the command never went back towards zero"
     assert rec.force_amplitude(revs - 1, 16) == pytest.approx(ALPHA_F, rel=0.01)
+
+
+def test_one_sensor_no_fusion_the_path_is_probed_then_the_error_cancelled(
+        router: str, spawn: Spawn, tmp_path: Path, recorder: Recorder) -> None:
+    """A bench with one accelerometer (``plant.sensors = [0]``): no three sensors to fuse,
+    so the controller cancels the configured channel ``accel0``, whose secondary path it
+    measures first (``identify``: 2 cycles × 4 probe values × 2 revolutions) and then
+    tracks. Order 16 of that channel falls by ≥ 30 dB within 20 revolutions of adapting,
+    and the converged order-16 force is α F again (eq. 2.22: one sensor sees the same mesh)."""
+    revs = 60
+    start_loop(spawn, router, tmp_path, revs=revs,
+               config={"plant": {"sensors": [0]}, "controller": {
+                   "control_start_rev": START, "error_channel": "accel0"}})
+    rec = wait_for(lambda r: revs - 1 in r.controller, 120, recorder)
+    modes = [rec.controller[r].mode for r in range(revs)]
+    probe_end = START + 16
+    assert set(modes[:START]) == {"off"} and set(modes[START:probe_end]) == {"identify"}
+    first = modes.index("adaptive")
+    base, after = rec.amplitude(START - 1, 16), rec.amplitude(first + 20, 16)
+    print(f"one sensor, error channel accel0: adaptive from rev {first}, order 16 "
+          f"{db(base, after):.1f} dB down 20 revolutions later; order-16 force "
+          f"{rec.force_amplitude(revs - 1, 16):.3f} N")
+    assert db(base, after) >= 30
+    assert rec.force_amplitude(revs - 1, 16) == pytest.approx(ALPHA_F, rel=0.05)
+    assert not rec.controller[revs - 1].diverged
+
+
+def test_one_sensor_and_no_error_channel_gets_zero_commands(
+        router: str, spawn: Spawn, tmp_path: Path, recorder: Recorder,
+        client: zenoh.Session) -> None:
+    """Nothing to cancel (no fusion, no ``controller.error_channel``): every drive is zero,
+    and the loop keeps running (commands keep coming: no watchdog)."""
+    revs = 20
+    start_loop(spawn, router, tmp_path, revs=revs, config={"plant": {"sensors": [0]}})
+    rec = wait_for(lambda r: revs - 1 in r.drives, 90, recorder)
+    assert not rec.controller  # no error signal: no controller state either
+    assert all(np.all(d.forces == 0) and not d.watchdog for d in rec.drives.values())

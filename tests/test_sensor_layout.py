@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.sensor_layout import LayoutError, SensorLayout
+from common.sensor_layout import LayoutError, SensorLayout, error_rows
 
 
 def test_the_plants_three_sensors_are_the_fusion_rows() -> None:
@@ -28,3 +28,13 @@ def test_housing_channels_do_not_fuse_and_rows_are_found_by_name() -> None:
     assert layout.row("a3") == 2
     with pytest.raises(LayoutError, match=r"'a9' is not in the sensor stream.*a1, a2, a3, a4"):
         layout.row("a9")
+
+
+def test_the_controller_fuses_when_it_can_else_reads_its_configured_channel() -> None:
+    assert error_rows(SensorLayout.report(), "accel1") == (0, 1, 2)
+    housing = SensorLayout(("a1", "a2"), ("housing",) * 2, (0.0, 90.0))
+    assert error_rows(housing, "a2") == (1,)
+    with pytest.raises(LayoutError, match=r"no controller\.error_channel is configured"):
+        error_rows(housing, "")
+    with pytest.raises(LayoutError, match="'a5' is not in the sensor stream"):
+        error_rows(housing, "a5")

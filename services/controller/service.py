@@ -1,8 +1,14 @@
 """The adaptive harmonic controller: sensor/accel → control/command + control/state (§4).
 
-Revolutions are assembled by sample index (common/revolution.py); the three readings are fused
-into the torsional acceleration (common/sensors.py) and referred back to the mesh, ε = x''. Once
-per revolution i it measures ε's coefficients at the controlled orders over exactly that
+Revolutions are assembled by sample index (common/revolution.py). The error ε: when the
+sensor stream has the report's three tangential sensors (``sensor/info``, asked on every new
+stream: common/sensor_layout.py), their readings are fused into the torsional acceleration
+(common/sensors.py) and referred back to the mesh, ε = x'', with the gear model's secondary
+path; otherwise ε is the channel ``controller.error_channel`` (a housing accelerometer, one
+sensor on the gear), whose path no model gives: it is measured first (``identify``: a probe
+command, common/path_probe.py) and tracked by recursive identification after. A stream with
+neither gets zero commands (said in the log, counted as ``blind`` revolutions). Once per
+revolution i it measures ε's coefficients at the controlled orders over exactly that
 revolution, updates the command (common/harmonic_control.py, eqs 4.1–4.5) and addresses it to
 revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
 eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``.
@@ -19,6 +25,7 @@ publishes), it sends zero commands for the first ``1 + delay_revs`` revolutions 
 from __future__ import annotations
 
 import cmath
+import dataclasses
 import logging
 import math
 import threading
@@ -35,7 +42,10 @@ from common.bus import Bus, Inbox, SampleInbox, ZenohBus
 from common.config import Config
 from common.control_mode import ConfiguredMode, ControlModePolicy
 from common.messages import AllocatorState, ControlCommand, ControllerState, bounded_force
+from common.path_probe import PathProbe
 from common.revolution import Revolution
+from common.sensor_layout import LayoutError, error_rows
+from services.sensor_stream import ask_layout
 
 log = logging.getLogger("meshguard.controller")
 HELLO_WAIT_S = 0.5
@@ -53,7 +63,7 @@ class ControllerNode:
         law = hc.HarmonicController(
             orders=c.orders, step_size=c.step_size, leakage=c.leakage, delay_revs=c.delay_revs,
             identify=c.identify, min_excitation=IDENTIFY_MIN_EXCITATION if c.identify else 0.0)
-        self.policy = ControlModePolicy(
+        fusion = ControlModePolicy(
             law=law, mode=cast(ConfiguredMode, c.mode), start_rev=c.control_start_rev,
             fixed_command_n=np.array([g.alpha * g.load_n if o == g.teeth else 0.0
                                       for o in c.orders], dtype=complex),
@@ -64,9 +74,20 @@ class ControllerNode:
         model = hc.model_secondary_path(
             c.orders, mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
             k0_n_per_m=g.k0_n_per_m, shaft_hz=g.shaft_hz, fs=g.fs_hz, measurement="bandlimited")
-        self.control = self.policy.initial_state(
-            model * cmath.exp(1j * math.radians(c.path_phase_error_deg)))
-        self.inbox = SampleInbox("controller", self.spr)
+        self.fusion = (fusion, model * cmath.exp(1j * math.radians(c.path_phase_error_deg)))
+        # a channel's path is unknown: probe it, then identify it online (the start value
+        # of the estimate is a placeholder the probe replaces)
+        self.channel = (dataclasses.replace(
+            fusion, law=dataclasses.replace(law, identify=True,
+                                            min_excitation=IDENTIFY_MIN_EXCITATION),
+            probe=PathProbe(len(c.orders), amplitude_n=c.probe_force_n,
+                            hold_revs=c.probe_hold_revs)), np.ones(len(c.orders)))
+        self.policy = fusion
+        self.control = fusion.initial_state(self.fusion[1])
+        self.rows: tuple[int, ...] | None = (0, 1, 2)  # of the error; None: no error signal
+        self.stream: int | None = None  # epoch of the stream self.rows was chosen for
+        self.blind = 0  # revolutions with no error signal (zero commands)
+        self.inbox = SampleInbox("controller", self.spr, channels=None)
         self.allocator = Inbox("controller-allocator", maxsize=256)
         self.cmd_pub = bus.publisher(keys.CONTROL_COMMAND, control=True)
         self.state_pub = bus.publisher(keys.CONTROL_STATE, control=True)
@@ -83,11 +104,51 @@ class ControllerNode:
             log.warning("rev %d: the allocator's watchdog zeroed the drive; restarting the "
                         "adaptation from zero", s.rev)
 
-    def on_revolution(self, r: Revolution) -> None:
+    def on_new_stream(self) -> None:
+        """Choose the error's rows for the stream that just started (and the policy: the
+        gear model's path for the fusion, probe and identification for a channel); the
+        adaptation starts afresh when the choice changes."""
+        self.stream = self.inbox.epoch
+        layout = ask_layout(self.bus, self.inbox.stream_channels, log)
+        try:
+            rows = None if layout is None else error_rows(
+                layout, self.cfg.controller.error_channel)
+        except LayoutError as exc:
+            log.error("%s: the actuators get zero commands", exc)
+            rows = None
+        policy, g_start = self.fusion if rows is not None and len(rows) == 3 else self.channel
+        if rows is not None and layout is not None and (rows != self.rows
+                                                         or policy is not self.policy):
+            if policy is self.fusion[0]:
+                log.info("error signal: the fusion of rows %s (gear model's path)", rows)
+            else:
+                log.info("error signal: channel %s (its path measured by a probe of %g N, "
+                         "then identified)", layout.names[rows[0]],
+                         self.cfg.controller.probe_force_n)
+            self.policy, self.control = policy, policy.initial_state(g_start)
+        self.rows = rows
+
+    def error_of(self, r: Revolution) -> np.ndarray:
+        """ε over revolution ``r``: x'' (m/s²) from the fusion, or the channel's samples."""
+        assert self.rows is not None
+        if len(self.rows) == 1:
+            return r.samples[self.rows[0]]
         g = self.cfg.gear
-        error = sensors.mesh_acceleration(  # x'', m/s²
-            r.samples, sensor_radius_m=g.sensor_radius_m, pitch_radius_m=g.pitch_radius_m,
-            pressure_angle_deg=g.pressure_angle_deg)
+        return sensors.mesh_acceleration(  # x'', m/s²
+            r.samples[list(self.rows)], sensor_radius_m=g.sensor_radius_m,
+            pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg)
+
+    def on_revolution(self, r: Revolution) -> None:
+        if self.inbox.epoch != self.stream:
+            self.on_new_stream()
+        apply_from = r.rev + 1 + self.cfg.controller.delay_revs
+        if self.rows is None:
+            self.blind += 1
+            zeros = np.zeros(len(self.orders))
+            self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
+                              w_n=zeros, v_n=zeros, mode="off")
+            return
+        error = self.error_of(r)
         coeffs = hc.revolution_coefficients(error, self.orders, spr=self.spr,
                                             theta_start=r.angle_rad)
         cost = hc.revolution_cost(error)
@@ -98,7 +159,6 @@ class ControllerNode:
             log.error("rev %d: control diverged (%s); falling back to the safe state",
                       r.rev, self.control.watch.reason)
         command = bounded_force(command)  # whatever the input, the command can be sent
-        apply_from = r.rev + 1 + self.cfg.controller.delay_revs
         if self.inbox.backlog_samples() > self.cfg.controller.delay_revs * self.spr:
             # samples of revolution apply_from are already waiting: the command is late
             self.late += 1
@@ -142,9 +202,10 @@ class ControllerNode:
             if not self.inbox.peek():
                 self.bus.wait(stop, WAIT_S)
         log.info("controller stopped: %d commands, %d late, %d rejected %s, %d gaps, %d "
-                 "restarts after the allocator's watchdog", self.cmd_pub.seq, self.late,
-                 self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.inbox.lost,
-                 self.control.restarts)
+                 "restarts after the allocator's watchdog, %d blind revolutions",
+                 self.cmd_pub.seq, self.late, self.inbox.rejects.total,
+                 dict(self.inbox.rejects.counts), self.inbox.lost, self.control.restarts,
+                 self.blind)
 
 
 def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:

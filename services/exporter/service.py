@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import typing
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -41,12 +42,13 @@ from prometheus_client.registry import Collector, CollectorRegistry
 from common import keys
 from common.config import Config
 from common.credentials import open_session_as
+from common.messages import Mode
 from common.rig_view import RigView, amplitude_db, controller_orders
 from services.rig_feed import RigFeed
 
 log = logging.getLogger("meshguard.exporter")
 TOPICS = (keys.CONTROL_STATE, keys.MONITOR_ALERTS, keys.MONITOR_METRICS)
-MODES = ("off", "fixed", "adaptive", "safe")
+MODES = typing.get_args(Mode)  # every controller mode, 0 or 1
 PUMP_S = 0.1
 PUMP_BUDGET_S = 0.05
 

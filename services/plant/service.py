@@ -1,6 +1,7 @@
 """The simulated sensor node: a gear with three accelerometers and three actuators.
 
-Publishes ``sensor/accel`` blocks, answers ``sensor/info``, applies ``actuator/drive`` per
+Publishes ``sensor/accel`` blocks (the rows of the accelerometers ``plant.sensors`` names: a
+simulated bench may have fewer than three), answers ``sensor/info``, applies ``actuator/drive`` per
 revolution (common/drive_schedule.py), and declares ``alive/plant``. Pacing: ``speed`` × real
 time, 0 for unpaced; if the process stalls for more than a revolution the simulated clock
 resumes from the wall clock (counted) instead of bursting the backlog out. ``lockstep`` waits
@@ -56,6 +57,8 @@ class PlantNode:
         bus.declare_alive()
         self.lockstep_timeouts = 0
         self.stalls = 0
+        self.rows = list(cfg.plant.sensors)
+        self.channels = tangential_channels(rows=self.rows)
 
     def _answer_queries(self) -> None:
         g, p = self.cfg.gear, self.cfg.plant
@@ -68,7 +71,7 @@ class PlantNode:
                 gravity_m_per_s2=self.cfg.sensors.gravity_m_per_s2, teeth=g.teeth,
                 speed_rpm=g.speed_rpm, next_index=self.plant.next_index,
                 late_drives=self.schedule.late, rejected=self.drives.rejects.total,
-                lockstep_timeouts=self.lockstep_timeouts, **tangential_channels())
+                lockstep_timeouts=self.lockstep_timeouts, **self.channels)
             self.info_seq += 1
             with query:
                 query.reply(query.key_expr, info.encode())
@@ -128,7 +131,7 @@ class PlantNode:
             out = self.plant.step(self.schedule.current)
             self.accel.send(SampleBlock, first_index=out.start_index, fs_hz=fs,
                             samples_per_rev=self.spr, angle_rad=float(out.theta[0]),
-                            samples=out.sensors)
+                            samples=out.sensors[self.rows])
             lag = pacer.stalls
             wait = pacer.delay((self.plant.next_index - first_index) / fs, time.monotonic())
             if pacer.stalls > lag:
