@@ -135,9 +135,9 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
     def pipeline(loop: Loop, samples: np.ndarray, angle: float, rev: int,
                  coefficients: Callable[[np.ndarray, float], np.ndarray]) -> bytes:
         """What ControllerNode.on_revolution does for the command, with a chosen projection."""
-        theta = angle + 2 * np.pi * np.arange(spr) / spr
-        torsional, _, _ = sensors.fuse(sensors.sensor_trig(theta), samples, grav)
-        error = torsional / gain
+        error = sensors.mesh_acceleration(samples, sensor_radius_m=g.sensor_radius_m,
+                                          pitch_radius_m=g.pitch_radius_m,
+                                          pressure_angle_deg=g.pressure_angle_deg)
         coeffs = coefficients(error, angle)
         hc.revolution_cost(error)
         loop.state = law.update(loop.state, coeffs)

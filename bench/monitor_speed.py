@@ -43,15 +43,13 @@ def main() -> None:
     plant = gear_plant(cfg)
     blocks = [plant.step() for _ in range(4 * g.samples_per_rev // cfg.plant.block_samples)]
     readings = np.concatenate([b.sensors for b in blocks], axis=1)[:, -g.samples_per_rev:]
-    theta = blocks[-1].theta[0] - 2 * np.pi * (g.samples_per_rev - cfg.plant.block_samples) \
-        / g.samples_per_rev + 2 * np.pi * np.arange(g.samples_per_rev) / g.samples_per_rev
-    gain = sensors.torsional_gain(g.sensor_radius_m, g.pitch_radius_m, g.pressure_angle_deg)
     history = [np.concatenate([b.accel for b in blocks])[i * 512:(i + 1) * 512]
                for i in range(4)]
 
-    def fuse() -> np.ndarray:
-        tors, _, _ = sensors.fuse(sensors.sensor_trig(theta), readings, 9.81)
-        return tors / gain  # type: ignore[no-any-return]
+    def fuse() -> np.ndarray:  # what MonitorNode.on_revolution does
+        return sensors.mesh_acceleration(readings, sensor_radius_m=g.sensor_radius_m,
+                                         pitch_radius_m=g.pitch_radius_m,
+                                         pressure_angle_deg=g.pressure_angle_deg)
 
     error = fuse()
     analysis = analyse_revolution(error, **opts)
