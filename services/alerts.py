@@ -11,8 +11,8 @@ from typing import TextIO
 
 from common import keys
 from common.bus import Inbox
-from common.connect import WAIT_S, open_client
-from common.credentials import client_config_for
+from common.connect import WAIT_S
+from common.credentials import open_session_as
 from common.messages import SEVERITY_RANK, Alert, MessageError, decode
 from services.echo import to_json
 
@@ -32,9 +32,8 @@ def follow(endpoint: str, rig: str, *, severity: str, as_json: bool, stop: threa
     """Print live alerts of ``rig`` (or ``*``) at or above ``severity`` until stopped (the
     viewer identity of ``credentials``; waits ``WAIT_S`` for the router)."""
     inbox = Inbox("alerts")
-    with open_client(lambda ms: client_config_for(credentials, "alerts", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=WAIT_S, stop=stop, log=log) as session:
+    with open_session_as("alerts", endpoint, credentials, timeout_s=WAIT_S, stop=stop,
+                         log=log) as session:
         session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
         while not stop.is_set():
             item = inbox.get(timeout=0.1)
@@ -59,10 +58,8 @@ def history(endpoint: str, rig: str, *, from_rev: int | None, to_rev: int | None
     selector = f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}/**?{params}"
     refused = False
     alerts = []
-    with open_client(lambda ms: client_config_for(credentials, "alerts", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=timeout, stop=threading.Event(),
-                     log=log) as session:
+    with open_session_as("alerts", endpoint, credentials, timeout_s=timeout,
+                         stop=threading.Event(), log=log) as session:
         for reply in session.get(selector, timeout=timeout):
             if reply.ok is None:
                 err = reply.err

@@ -15,8 +15,8 @@ import numpy as np
 
 from common import keys
 from common.bus import Inbox
-from common.connect import WAIT_S, open_client
-from common.credentials import client_config_for
+from common.connect import WAIT_S
+from common.credentials import open_session_as
 from common.messages import Message, MessageError, decode_any
 
 log = logging.getLogger("meshguard.echo")
@@ -62,10 +62,8 @@ def run(endpoint: str, key: str, rig: str, *, count: int | None, timeout: float 
     inbox = Inbox("echo")
     printed = 0
     deadline = None if timeout is None else time.monotonic() + timeout
-    with open_client(lambda ms: client_config_for(credentials, "echo", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=WAIT_S if timeout is None else timeout, stop=stop,
-                     log=log) as session:
+    with open_session_as("echo", endpoint, credentials, stop=stop, log=log,
+                         timeout_s=WAIT_S if timeout is None else timeout) as session:
         sub = session.declare_subscriber(selector, inbox.callback)
         try:
             while not stop.is_set() and (count is None or printed < count):

@@ -18,8 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
 
-from common.connect import WAIT_S, ConnectInterrupted, RouterUnavailable, open_client
-from common.credentials import client_config_for
+from common.connect import WAIT_S, ConnectInterrupted, RouterUnavailable
+from common.credentials import open_session_as
 
 ROUTER_WAIT_S = WAIT_S  # how long a service started by hand waits for its router
 
@@ -62,9 +62,8 @@ def wait_for_router(endpoint: str, service: str, credentials: Path, stop: thread
     :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is set
     (:class:`ConnectInterrupted`); :class:`~common.credentials.CredentialsError` naming the
     file when the identity is missing."""
-    with open_client(lambda ms: client_config_for(credentials, service, endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=timeout_s, stop=stop, log=log):
+    with open_session_as(service, endpoint, credentials, timeout_s=timeout_s, stop=stop,
+                         log=log):
         pass
 
 

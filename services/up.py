@@ -52,7 +52,7 @@ from common import credentials as credentials_mod
 from common import keys
 from common.config import ConfigError
 from common.connect import EndpointError, open_client, parse_endpoint
-from common.credentials import client_config_for
+from common.credentials import client_config_for, open_session_as
 from services import procs
 from services.runtime import graceful_stop
 
@@ -268,9 +268,8 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
     def on_output(_: zenoh.Sample) -> None:
         activity[0] = time.monotonic()
 
-    with open_client(lambda ms: client_config_for(credentials, "up", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=ROUTER_START_S, stop=stop, log=log) as session:
+    with open_session_as("up", endpoint, credentials, timeout_s=ROUTER_START_S, stop=stop,
+                         log=log) as session:
         session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
         for topic in ("control/**", "monitor/**"):
             session.declare_subscriber(keys.topic("*", topic), on_output)
