@@ -71,7 +71,6 @@ from functools import cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import fft as sp_fft
-from scipy import signal as sp_signal
 
 __all__ = ["choi_williams", "pwvd", "spwvd", "swt", "wvd"]
 
@@ -93,7 +92,26 @@ def analytic(x: ArrayLike) -> ComplexArray:
         raise ValueError("Parameter x must contain finite numbers only!")
     if np.iscomplexobj(arr):
         return arr.astype(np.complex128)
-    return np.asarray(sp_signal.hilbert(arr.astype(np.float64)), dtype=np.complex128)
+    # the FFT Hilbert transform (as scipy.signal.hilbert, without importing scipy.signal:
+    # 0.7 s of every monitor's start-up): positive frequencies doubled, negative ones zeroed
+    n = arr.size
+    gain = np.zeros(n)
+    gain[0] = 1.0
+    gain[1:(n + 1) // 2] = 2.0
+    if n % 2 == 0:
+        gain[n // 2] = 1.0
+    return np.asarray(sp_fft.ifft(sp_fft.fft(arr.astype(np.float64)) * gain),
+                      dtype=np.complex128)
+
+
+def _convolve_same(a: ComplexArray, kernel: FloatArray) -> ComplexArray:
+    """``a`` (N, M) convolved with ``kernel`` (P, 1 or M) along axis 0, the central N rows
+    (``scipy.signal.fftconvolve(a, kernel, mode="same", axes=0)``)."""
+    n, p = a.shape[0], kernel.shape[0]
+    size = sp_fft.next_fast_len(n + p - 1)
+    full = sp_fft.ifft(sp_fft.fft(a, size, axis=0) * sp_fft.fft(kernel, size, axis=0), axis=0)
+    start = (p - 1) // 2
+    return np.asarray(full[start:start + n], dtype=np.complex128)
 
 
 def _positive_int(name: str, value: object, minimum: int = 1) -> int:
@@ -238,7 +256,7 @@ def _smoothed_kernel(
     else:
         q = np.empty((z.size, 1, max_lag + 1), dtype=np.complex128)
         _reversed_kernel(z, 0, 1, max_lag, q)
-        out[...] = sp_signal.fftconvolve(q[:, 0], kernel, mode="same", axes=0)[::hop]
+        out[...] = _convolve_same(q[:, 0], kernel)[::hop]
     # Sum of G over the valid taps  p in [n + m - (N-1), n - m] ∩ [-Lg, Lg].
     centres = hop * np.arange(count)[:, None]
     lags = np.arange(max_lag + 1)

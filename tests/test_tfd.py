@@ -466,3 +466,19 @@ def test_invalid_options_are_rejected(kwargs: dict[str, object], message: str) -
 def test_invalid_signals_are_rejected(x: FloatArray) -> None:
     with pytest.raises(ValueError, match="Parameter x"):
         wvd(x)
+
+
+def test_analytic_signal_and_same_convolution_match_scipy_signal() -> None:
+    """tfd's own FFT Hilbert transform and "same" convolution (scipy.signal is not imported
+    by the monitor: 0.7 s of start-up) against scipy.signal's, odd and even lengths."""
+    import scipy.signal
+
+    rng = np.random.default_rng(5)
+    for n in (7, 8, 513):
+        x = rng.standard_normal(n)
+        np.testing.assert_allclose(tfd.analytic(x), scipy.signal.hilbert(x), atol=1e-12)
+    for rows, taps, cols in ((100, 9, 1), (257, 31, 17), (64, 4, 5)):
+        a = rng.standard_normal((rows, cols)) + 1j * rng.standard_normal((rows, cols))
+        kernel = rng.standard_normal((taps, cols))
+        np.testing.assert_allclose(tfd._convolve_same(a, kernel), scipy.signal.fftconvolve(
+            a, kernel, mode="same", axes=0), atol=1e-12)
