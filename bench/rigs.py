@@ -13,7 +13,9 @@ reports, per N:
 - dropped blocks (the controller's ``gaps``: revolutions it could not complete);
 - the monitor's lag (revolutions between the plant's last block and the monitor's last
   metrics: a monitor falling behind) at the end;
-- memory growth: every child's resident memory, first → last sample (MB, summed).
+- memory growth: every child's resident memory, first → last sample (MB, summed);
+- the busiest process (the one that saturates first: the highest CPU of one process) and
+  the machine's own stalls meanwhile (``time.sleep(1 ms)`` overshoot in a thread here).
 
 A run **holds real time** when no command was late, no block dropped and the monitor's lag
 stayed under ``--max-lag`` revolutions. Without ``--all`` the sweep stops at the first N
@@ -50,7 +52,9 @@ import zenoh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.report import header, table  # noqa: E402
+from report import header, table  # noqa: E402
+from stall_probe import ThreadStallProbe  # noqa: E402
+
 from common import keys  # noqa: E402
 from common.credentials import open_session_as  # noqa: E402
 from common.messages import (  # noqa: E402
@@ -129,6 +133,8 @@ class Result:
     monitor_lag_revs: int
     rss_mb: tuple[float, float]  # every child's resident memory summed, first → last
     heard: int  # rigs whose controller state was heard
+    busiest: tuple[str, float]  # "service of rig" with the highest CPU %, and that %
+    stalls: str  # the machine's sleep(1 ms) overshoot meanwhile
     holds: bool = False
 
     def judge(self, max_lag: int) -> None:
@@ -178,6 +184,7 @@ def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: floa
             gaps_before = sum(s.gaps for s in listener.controller.values())
         first: dict[tuple[str, str], tuple[float, float]] = {}
         last: dict[tuple[str, str], tuple[float, float]] = {}
+        probe = ThreadStallProbe().start()
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration_s and up.poll() is None:
             for who, pid in children.items():
@@ -187,6 +194,7 @@ def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: floa
                     last[who] = reading
             time.sleep(min(SAMPLE_S, max(0.0, duration_s - (time.monotonic() - t0))))
         elapsed = time.monotonic() - t0
+        stalls = probe.finish().text()
         late_plant = late_drives(session, rigs)
         with listener.lock:
             states = dict(listener.controller)
@@ -199,8 +207,10 @@ def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: floa
         except subprocess.TimeoutExpired:
             up.kill()
     cpu: dict[str, list[float]] = defaultdict(list)
-    for who in last:
-        cpu[who[1]].append(100.0 * (last[who][0] - first[who][0]) / elapsed)
+    per_process = {who: 100.0 * (last[who][0] - first[who][0]) / elapsed for who in last}
+    for who, pct in per_process.items():
+        cpu[who[1]].append(pct)
+    busiest = max(per_process, key=lambda who: per_process[who], default=("", ""))
     return Result(
         rigs=n, elapsed_s=elapsed,
         cpu_pct={s: statistics.median(v) for s, v in sorted(cpu.items())},
@@ -210,7 +220,8 @@ def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: floa
         gaps=sum(s.gaps for s in states.values()) - gaps_before,
         monitor_lag_revs=max(lag, default=0),
         rss_mb=(sum(v[1] for v in first.values()), sum(v[1] for v in last.values())),
-        heard=len(states))
+        heard=len(states), stalls=stalls,
+        busiest=(f"{busiest[1]} of {busiest[0]}", per_process.get(busiest, 0.0)))
 
 
 def main() -> None:
@@ -245,6 +256,9 @@ def main() -> None:
              "yes" if r.holds else "NO"] for r in results]
     print(table(rows, ["N", *(f"{s} %" for s in services), "total %", "late/min",
                        "late drives/min", "gaps", "monitor lag", "RSS MB", "real time"]))
+    for r in results:
+        print(f"  N = {r.rigs}: busiest process {r.busiest[0]} at {r.busiest[1]:.0f} % of a "
+              f"core; {r.stalls}")
     if args.json:
         Path(args.json).write_text(json.dumps([dataclasses.asdict(r) for r in results],
                                               indent=1))
