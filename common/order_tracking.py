@@ -61,9 +61,11 @@ per revolution, mesh order 16, noise at 30 % of the mesh amplitude):
   fast: ±1 % at 1–4 Hz (0.1–0.4 orders) → ≤ 0.27°, ±0.2 % at 8 Hz → 0.37°. The real GFD
   gearbox (N = 32, 29.75 Hz; per-revolution speeds 1771–1797 rpm) puts its strongest line
   in orders 20–40 at 32.00 on every channel.
-* Processing is of whole signals (the mesh band-pass is one FFT of the recording; the tacho
-  spline and the anti-alias filter see the whole signal), not streaming: a replay computes
-  the angle domain once and publishes it block by block. Throughput: ``bench/daq_speed.py``.
+* Processing here is of whole signals (the mesh band-pass is one FFT of the recording; the
+  tacho spline and the anti-alias filter see the whole signal): a replay computes the angle
+  domain once and publishes it block by block. A live stream goes through
+  :mod:`common.order_stream`, which runs these functions on overlapping windows and carries
+  the angle from one to the next. Throughput: ``bench/daq_speed.py``.
 
 Exceptions::
 
@@ -105,8 +107,10 @@ __all__ = [
     "angle_constant",
     "angle_from_mesh",
     "angle_from_tacho",
+    "check_speeds",
     "mesh_reference_channel",
     "order_track",
+    "read_revolutions",
     "resample_to_angle",
     "tacho_edges",
 ]
@@ -220,8 +224,10 @@ def _samples(x: ArrayLike, ndim: int) -> FloatArray:
     return arr
 
 
-def _check_speeds(rpm: FloatArray, times_s: FloatArray, min_rpm: float | None,
-                  max_rpm: float | None) -> None:
+def check_speeds(rpm: FloatArray, times_s: FloatArray, min_rpm: float | None,
+                 max_rpm: float | None) -> None:
+    """Raise :class:`SpeedRangeError` naming the first speed ``rpm[i]`` (at ``times_s[i]``,
+    s) outside ``[min_rpm, max_rpm]`` (None: unbounded on that side)."""
     low = np.flatnonzero(rpm < min_rpm) if min_rpm is not None else np.empty(0, int)
     high = np.flatnonzero(rpm > max_rpm) if max_rpm is not None else np.empty(0, int)
     for where, what, limit in ((low, "below", min_rpm), (high, "above", max_rpm)):
@@ -339,7 +345,7 @@ def angle_from_tacho(
             f"{ratio[i]:.2f}× its neighbours'); {bad.size} bad interval(s) -- check the "
             "sensor, the threshold and pulses_per_rev, or the speed changes faster than "
             f"{max_pulse_change:.0%} per pulse")
-    _check_speeds(60.0 / (ppr * intervals), edges[:-1], min_speed_rpm, max_speed_rpm)
+    check_speeds(60.0 / (ppr * intervals), edges[:-1], min_speed_rpm, max_speed_rpm)
     return ShaftAngle(times_s=edges, angles_rev=np.arange(edges.size) / ppr,
                       interpolation="cubic")
 
@@ -550,6 +556,19 @@ def _resample(x: FloatArray, angle: ShaftAngle, *, fs: float, spr: int, anti_ali
     first, last = math.ceil(begin), math.floor(end)
     if last - first < 1:
         raise OrderTrackingError(f"the signal spans {end - begin:.3g} revolutions: no whole one")
+    return read_revolutions(x, angle, fs=fs, spr=spr, first=first, last=last,
+                            anti_alias=anti_alias, spectra=spectra)
+
+
+def read_revolutions(x: FloatArray, angle: ShaftAngle, *, fs: float, spr: int, first: int,
+                     last: int, anti_alias: bool, spectra: ComplexArray | None = None
+                     ) -> AngleDomain:
+    """Revolutions ``first … last - 1`` of validated samples ``x`` (C, N) read at the angle
+    ``angle`` (times from ``x``'s first sample; the caller keeps them inside the signal):
+    the anti-alias low-pass of the module docstring over ``x`` (from ``spectra``, its
+    ``rfft``, when given), then cubic reads. The streaming tracker
+    (:mod:`common.order_stream`) calls it on each window."""
+    n = x.shape[1]
     grid = first + np.arange((last - first) * spr + 1) / spr
     times = angle.times_at(grid)
     bounds = times[::spr]
@@ -651,7 +670,7 @@ def order_track(
     domain = _resample(x, angle, fs=fs, spr=_int_at_least("samples_per_rev", samples_per_rev, 8),
                        anti_alias=True, spectra=spectra)
     if mode != "tacho":
-        _check_speeds(domain.speed_rpm, domain.start_s, min_speed_rpm, max_speed_rpm)
+        check_speeds(domain.speed_rpm, domain.start_s, min_speed_rpm, max_speed_rpm)
     return domain
 
 
