@@ -148,6 +148,24 @@ class MonitorConfig:
 
 
 @dataclass(frozen=True)
+class DaqConfig:
+    """The live DAQ sources (``nidaqmx:DEVICE``, ``sounddevice:DEVICE``): input range, the
+    drive outputs and their watchdog (common/live_daq.py)."""
+
+    ai_max_v: float = _num(10.0, 0.01, 100.0, "nidaqmx: analog-input range ± this")
+    ao_channels: str = field(default="ao0:2", metadata={
+        "doc": "nidaqmx: the three drive outputs (sounddevice: its first three outputs)"})
+    ao_max_v: float = _num(10.0, 0.01, 100.0, "drive output limit ± this (sound: 1 = full "
+                           "scale)")
+    drive_n_per_v: float = _num(100.0, -1e7, 1e7, "actuator amplifier gain (negative: "
+                                "inverting; not 0)")
+    drive_watchdog_s: float = _num(0.5, 0.01, 600.0, "outputs to zero when no valid drive "
+                                   "came for this long")
+    read_s: float = _num(0.02, 0.001, 1.0, "samples read (and outputs written) per acquisition")
+    output_lead_s: float = _num(0.1, 0.001, 10.0, "output samples queued ahead of the inputs")
+
+
+@dataclass(frozen=True)
 class BusConfig:
     router_endpoint: str = field(default="tcp/127.0.0.1:7447")
     dashboard_port: int = _num(8080, 1, 65535, "dashboard HTTP port")
@@ -168,6 +186,7 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     bus: BusConfig = field(default_factory=BusConfig)
+    daq: DaqConfig = field(default_factory=DaqConfig)
 
     def __post_init__(self) -> None:
         if not RIG_ID.match(self.rig):
@@ -308,6 +327,7 @@ __all__ = [
     "Config",
     "ConfigError",
     "ControllerConfig",
+    "DaqConfig",
     "GearConfig",
     "IntegratorConfig",
     "MonitorConfig",

@@ -5,7 +5,9 @@ about itself, and what it does with a drive. Two implementations side by side:
   tangential accelerometers on the gear, applies the actuator drive it is given;
 * :class:`ReplayNode` -- a recording (:mod:`common.recordings`) brought to the angle domain
   (:mod:`common.order_tracking`) and handed out block by block; it has no actuators, so it
-  counts the drives it receives and applies none.
+  counts the drives it receives and applies none;
+* :class:`common.live_node.LiveNode` -- a live DAQ device (nidaqmx, sounddevice) tracked
+  block by block (:mod:`common.order_stream`), its outputs driven.
 
 A node is a mutable source, like a file handle: ``node.step(drive)`` returns the next
 :class:`NodeBlock` (``None`` at the end of a replay), ``node.info()`` a :class:`NodeInfo`
@@ -134,6 +136,10 @@ class SensorNode(Protocol):
         """What the node does with a drive: ``applied`` or ``ignored``."""
         ...
 
+    def close(self) -> None:
+        """Release what the node holds (a live device: outputs to zero); idempotent."""
+        ...
+
 
 # --------------------------------------------------------------------------------------
 # The simulated gear
@@ -158,6 +164,9 @@ class PlantNode:
 
     def drive_outcome(self) -> DriveOutcome:
         return "applied"
+
+    def close(self) -> None:
+        """Nothing to release."""
 
     def step(self, drive: FloatArray | None = None) -> NodeBlock:
         spr = self._plant.samples_per_rev
@@ -216,6 +225,9 @@ class ReplayNode:
 
     def drive_outcome(self) -> DriveOutcome:
         return "ignored"
+
+    def close(self) -> None:
+        """Nothing to release (the recording is in memory)."""
 
     @property
     def domain(self) -> AngleDomain:

@@ -20,6 +20,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -122,12 +123,19 @@ def _add_run(sub: Subparsers) -> None:
     plant.add_argument("--revs", type=int, help="stop cleanly after N revolutions")
     plant.set_defaults(handler=run_plant)
     daq = services.add_parser(
-        "daq", help="the DAQ bridge: a recording replayed as the rig's sensor node",
+        "daq", help="the DAQ bridge: a recording replayed, or a live DAQ device (nidaqmx:, "
+                    "sounddevice:), as the rig's sensor node",
         description="Read SOURCE, order-track it to the angle domain and publish it as "
-                    "sensor/accel blocks (answering sensor/info); drives are logged and "
-                    "ignored; stops at the end of the replay (exit 0) unless --loop.",
-        epilog="example: meshguard run daq --source csv:run.csv --fs-hz 12800 --channels "
-               "a1,a2,a3 --mesh-order 32 --shaft-rpm 1785 --speed 0")
+                    "sensor/accel blocks (answering sensor/info). A recording's drives are "
+                    "logged and ignored; it stops at the end of the replay (exit 0) unless "
+                    "--loop. A live source (nidaqmx:DEVICE, sounddevice:DEVICE) acquires "
+                    "continuously, tracks block by block and drives the three actuator "
+                    "outputs (config [daq]: N/V gain, limits, a watchdog that zeroes them "
+                    "when no valid drive came for daq.drive_watchdog_s); see docs/daq.md.",
+        epilog="examples: meshguard run daq --source csv:run.csv --fs-hz 12800 --channels "
+               "a1,a2,a3 --mesh-order 32 --shaft-rpm 1785 --speed 0; meshguard run daq "
+               "--source nidaqmx:Dev1 --channels ai0:2 --fs-hz 25600 --mesh-order 16 "
+               "--shaft-rpm 600")
     _common(daq)
     add_daq_options(daq)
     daq.set_defaults(handler=run_daq)
@@ -313,21 +321,28 @@ def run_plant(args: argparse.Namespace) -> int:
 
 
 def run_daq(args: argparse.Namespace) -> int:
+    from common.live_daq import is_live_source
     from services.daq.service import check_rows
     from services.daq.service import run as run_service
-    from services.daq_options import replay_from_args
+    from services.daq_options import live_from_args, replay_from_args
     from services.runtime import serve, setup_logging
 
     cfg = load_config(args)
-    try:
-        node = replay_from_args(args, cfg)
-        check_rows(node)
-    except ValueError as exc:  # RecordingError, OrderTrackingError, SourceShapeError
+    live = is_live_source(args.source)
+    try:  # RecordingError, OrderTrackingError, LiveSourceError: one line
+        node = live_from_args(args, cfg) if live else replay_from_args(args, cfg)
+    except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    setup_logging("daq")
-    creds = credentials_cmd.directory(args)
-    return serve("daq", cfg.bus.router_endpoint, creds,
-                 lambda stop: run_service(cfg, node, args.speed, stop, creds))
+    with contextlib.closing(node):  # a live node: outputs to zero, the device released
+        try:
+            check_rows(node)
+        except ValueError as exc:  # SourceShapeError
+            raise ConfigError(str(exc)) from None
+        setup_logging("daq")
+        creds = credentials_cmd.directory(args)
+        return serve("daq", cfg.bus.router_endpoint, creds,  # live: the device paces
+                     lambda stop: run_service(cfg, node, 0.0 if live else args.speed, stop,
+                                              creds))
 
 
 def run_allocator(args: argparse.Namespace) -> int:

@@ -1,11 +1,16 @@
-"""The DAQ bridge: a recording replayed as the rig's sensor node (``meshguard run daq``).
+"""The DAQ bridge: a recording replayed, or a live device, as the rig's sensor node
+(``meshguard run daq``).
 
-Behind the sensor-node interface (common/sensor_node.py ``ReplayNode``, opened with the daq
+Behind the sensor-node interface (common/sensor_node.py ``ReplayNode``, or
+common/live_node.py ``LiveNode`` for ``nidaqmx:``/``sounddevice:``, opened with the daq
 options of services/daq_options.py): publishes ``sensor/accel`` blocks with the sensor-stream
-QoS (DROP, like the plant), answers ``sensor/info``, declares ``alive/daq``; paced at
-``--speed`` × real time by the plant's :class:`common.pacing.Pacer` (0: unpaced). The drives
-it receives are validated, logged and counted, and applied to nothing (a replay has no
-actuators). At the end of the replay it stops cleanly (exit 0) unless ``--loop``.
+QoS (DROP, like the plant), answers ``sensor/info``, declares ``alive/daq``; a replay is paced
+at ``--speed`` × real time by the plant's :class:`common.pacing.Pacer` (0: unpaced), a live
+node by its device's sample clock. The drives it receives are validated, logged and counted,
+and passed to the node: a replay applies nothing (it has no actuators), a live node with
+outputs drives them. At the end of the replay it stops cleanly (exit 0) unless ``--loop``;
+a live device that fails, or a live stream whose order tracking is lost, stops it with one
+error line (exit 1). The node is closed on the way out (a live node's outputs to zero).
 
 A sample block carries one row per channel (1 … 16, ``messages.MAX_CHANNELS``), and
 ``sensor/info`` describes each row (name, mounting, angle, unit, sensitivity); a source with
@@ -24,7 +29,9 @@ import numpy as np
 from common import keys
 from common.bus import Bus, Inbox, QueryInbox, ZenohBus
 from common.config import Config
+from common.live_node import DeviceError
 from common.messages import MAX_CHANNELS, ActuatorDrive, SampleBlock, SensorInfo
+from common.order_tracking import OrderTrackingError
 from common.pacing import Pacer
 from common.sensor_node import SensorNode
 
@@ -93,7 +100,7 @@ class DaqBridge:
                 continue
             self.drives_received += 1
             if self.drives_received == 1 or self.drives_received % 100 == 0:
-                log.info("drive for rev %d received and ignored (%s; %d so far)", drive.rev,
+                log.info("drive for rev %d received and %s (%d so far)", drive.rev,
                          self.node.drive_outcome(), self.drives_received)
             latest = drive.forces
         return latest
@@ -114,19 +121,28 @@ class DaqBridge:
                 stop.wait(wait)
         self._answer_queries()
         info = self.node.info()
-        log.info("daq stopped at sample %d: %d blocks, %d drives received and ignored, %d "
-                 "rejected, %d stalls", info.next_index, self.accel.seq, info.drives_ignored,
+        log.info("daq stopped at sample %d: %d blocks, %d drives received and applied, %d "
+                 "drives received and ignored, %d rejected, %d stalls", info.next_index,
+                 self.accel.seq, info.drives_applied, info.drives_ignored,
                  self.drives.rejects.total, self.pacer.stalls)
 
 
 def run(cfg: Config, node: SensorNode, speed: float, stop: threading.Event,
         credentials: Path) -> int:
-    """Publish ``node`` until it ends or ``stop``; returns a process exit code."""
-    with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "daq", credentials, stop=stop) as bus:
-        bridge = DaqBridge(cfg, bus, node, speed=speed)
-        info = node.info()
-        log.info("daq up: rig %s, %s, %d channels, %d samples/rev, blocks of %d, %.1f rpm",
-                 cfg.rig, info.source, len(info.channels), info.samples_per_rev,
-                 info.block_samples, info.speed_rpm)
-        bridge.run(stop)
+    """Publish ``node`` until it ends or ``stop``, then close it; returns a process exit
+    code (1, with one error line, when a live device or its order tracking fails)."""
+    try:
+        with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "daq", credentials, stop=stop) as bus:
+            bridge = DaqBridge(cfg, bus, node, speed=speed)
+            info = node.info()
+            log.info("daq up: rig %s, %s, %d channels, %d samples/rev, blocks of %d, %.1f rpm; "
+                     "drives %s", cfg.rig, info.source, len(info.channels),
+                     info.samples_per_rev, info.block_samples, info.speed_rpm,
+                     node.drive_outcome())
+            bridge.run(stop)
+    except (DeviceError, OrderTrackingError) as exc:
+        log.error("%s: %s", node.info().source, exc)
+        return 1
+    finally:
+        node.close()
     return 0

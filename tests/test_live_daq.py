@@ -1,0 +1,334 @@
+"""The live DAQ sources: the pure parts (common/live_daq.py: specs, volts ↔ newtons with the
+limits, the output watchdog, the drive player), the live node wired to a fake *driver
+object* (common/live_node.py; the same node the real nidaqmx / sounddevice drivers sit
+under), the wiring of ``live_from_args``, and the two failure paths of ``meshguard run daq
+--source nidaqmx:… / sounddevice:…`` as real subprocesses: the package not installed, and
+the package there but no device (no NI-DAQmx driver, no PortAudio, no such device)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+
+import numpy as np
+import pytest
+
+from common.config import Config, override
+from common.live_daq import (
+    DrivePlayer,
+    DriveScaling,
+    DriveWatchdog,
+    LiveSource,
+    LiveSourceError,
+    WatchdogState,
+    drive_samples,
+    is_live_source,
+    nidaqmx_channels,
+    parse_live_source,
+    sound_channels,
+)
+from common.live_node import DeviceError, LiveNode
+from common.order_stream import OrderStream
+from common.order_tracking import AngleDomain
+from services.cli import build_parser
+from services.daq_options import live_from_args
+from tests.test_export import meshguard
+from tests.test_order_tracking import FS, SPR, TEETH, gear_signal, mesh_peak_and_coherence, wander
+
+BLOCK = 64
+READ = 128  # samples per acquisition (0.02 s at FS)
+
+
+class FakeDriver:
+    """A :class:`common.live_node.LiveDriver` on a synthetic gear: ``rows`` accelerometers
+    (:func:`tests.test_order_tracking.gear_signal`) at the shaft angle of a ±2 % speed wander
+    around 600 rpm, read in order; what the node writes, kicks and closes is recorded."""
+
+    def __init__(self, *, rows: int = 3, outputs: int = 3, duration_s: float = 30.0) -> None:
+        _, theta = wander(0.02, duration_s=duration_s)
+        self.signal = np.stack([gear_signal(theta, teeth=TEETH, seed=s) for s in range(rows)])
+        self._outputs = outputs
+        self.position = 0
+        self.written: list[np.ndarray] = []
+        self.kicks = 0
+        self.closed = False
+
+    @property
+    def fs_hz(self) -> float:
+        return FS
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return tuple(f"ai{i}" for i in range(self.signal.shape[0]))
+
+    @property
+    def unit(self) -> str:
+        return "V"
+
+    @property
+    def outputs(self) -> int:
+        return self._outputs
+
+    def read(self, n: int) -> np.ndarray:
+        if self.position + n > self.signal.shape[1]:
+            raise DeviceError("fake: the signal ran out")
+        out = self.signal[:, self.position:self.position + n]
+        self.position += n
+        return out
+
+    def write(self, volts: np.ndarray) -> None:
+        assert volts.shape[0] == self._outputs
+        self.written.append(volts.copy())
+
+    def kick(self) -> None:
+        self.kicks += 1
+
+    def close(self) -> None:
+        self.closed = True
+
+    def output(self) -> np.ndarray:
+        return np.concatenate(self.written, axis=1)
+
+
+SCALING = DriveScaling(n_per_v=100.0, max_force_n=1000.0, max_volts=10.0)
+
+
+def live_node(driver: FakeDriver, *, timeout_s: float = 0.5) -> LiveNode:
+    tracker = OrderStream(fs_hz=FS, samples_per_rev=SPR, mode="mesh", nominal_speed_rpm=600.0,
+                          mesh_order=TEETH)
+    return LiveNode(driver, tracker, source="nidaqmx:Fake1", block_samples=BLOCK, scale=None,
+                    scaling=SCALING, watchdog=DriveWatchdog(timeout_s), read_samples=READ)
+
+
+# --------------------------------------------------------------------------------------
+# Specs
+# --------------------------------------------------------------------------------------
+def test_live_source_specs() -> None:
+    assert parse_live_source("nidaqmx:Dev1") == LiveSource("nidaqmx", "Dev1")
+    assert parse_live_source("sounddevice:3") == LiveSource("sounddevice", 3)
+    assert parse_live_source("sounddevice:USB Audio CODEC") == LiveSource("sounddevice",
+                                                                          "USB Audio CODEC")
+    assert parse_live_source("sounddevice:0").extra == "sound"
+    assert is_live_source("nidaqmx:Dev1") and not is_live_source("wav:nidaqmx.wav")
+    for bad in ("nidaqmx:", "nidaqmx:Dev 1", "sounddevice:", "csv:x.csv", "nidaqmx"):
+        with pytest.raises(LiveSourceError, match="live source"):
+            parse_live_source(bad)
+
+
+def test_channel_specs() -> None:
+    assert nidaqmx_channels("Dev1", ("ai0", "ai3:5", "cDAQ1Mod2/ai1")) == (
+        "Dev1/ai0", "Dev1/ai3", "Dev1/ai4", "Dev1/ai5", "cDAQ1Mod2/ai1")
+    for bad in (("ai0", "ai0"), ("ai3:1",), ("ai 0",), ()):
+        with pytest.raises(LiveSourceError):
+            nidaqmx_channels("Dev1", bad)
+    assert sound_channels(None, 2) == (0, 1) and sound_channels(None, 32) == tuple(range(16))
+    assert sound_channels(("1", "0"), 2) == (1, 0)
+    for names in (("2",), ("a1",), ("0", "0")):
+        with pytest.raises(LiveSourceError, match="channels"):
+            sound_channels(names, 2)
+
+
+# --------------------------------------------------------------------------------------
+# Volts and newtons
+# --------------------------------------------------------------------------------------
+def test_volts_and_newtons_with_the_limits() -> None:
+    forces = np.array([[-2000.0, -1000.0, -1.0, 0.0, 250.0, 999.0, 1000.0, 1e6]])
+    volts, clipped = SCALING.volts(forces)
+    np.testing.assert_array_equal(volts, [[-10.0, -10.0, -0.01, 0.0, 2.5, 9.99, 10.0, 10.0]])
+    assert clipped
+    inside = np.linspace(-1000.0, 1000.0, 11)
+    volts, clipped = SCALING.volts(inside)
+    assert not clipped
+    np.testing.assert_allclose(SCALING.newtons(volts), inside, rtol=4 * np.finfo(float).eps)
+    tight = DriveScaling(n_per_v=-50.0, max_force_n=1000.0, max_volts=5.0)  # inverting, ±5 V
+    volts, clipped = tight.volts([200.0, 400.0])  # 400 N would need -8 V
+    np.testing.assert_array_equal(volts, [-4.0, -5.0])
+    assert clipped and tight.newtons(-5.0) == 250.0
+    for bad in ({"n_per_v": 0.0}, {"n_per_v": math.inf}, {"max_force_n": -1.0},
+                {"max_volts": 0.0}):
+        with pytest.raises(ValueError, match="Parameter"):
+            DriveScaling(**{"n_per_v": 1.0, "max_force_n": 1.0, "max_volts": 1.0, **bad})
+
+
+# --------------------------------------------------------------------------------------
+# The watchdog's judgement
+# --------------------------------------------------------------------------------------
+def test_watchdog_judgement() -> None:
+    w = DriveWatchdog(0.5)
+    state = w.judge(WatchdogState(), 10.0)
+    assert state.expired and state.trips == 0  # no drive yet: zero, not a trip
+    state = w.on_drive(state, 1.0)
+    assert not state.expired
+    assert not w.judge(state, 1.499).expired
+    state = w.judge(state, 1.5)
+    assert state.expired and state.trips == 1
+    assert w.judge(state, 9.0).trips == 1  # one trip, however long it stays stale
+    state = w.judge(w.on_drive(state, 9.0), 9.6)
+    assert state.expired and state.trips == 2
+    with pytest.raises(ValueError, match="timeout_s"):
+        DriveWatchdog(0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Drive samples and the player
+# --------------------------------------------------------------------------------------
+def test_drive_samples_hold_each_angle_sample() -> None:
+    volts = np.arange(2 * 8, dtype=float).reshape(2, 8)
+    out = drive_samples(volts, period_s=0.01, fs_hz=2000.0)  # 20 samples for 8 angles
+    assert out.shape == (2, 20)
+    k = (np.arange(20) * 8) // 20
+    np.testing.assert_array_equal(out, volts[:, k])
+    assert np.array_equal(np.unique(out[0]), volts[0])  # every angle sample held, in order
+    with pytest.raises(ValueError):
+        drive_samples(volts, period_s=0.0, fs_hz=1.0)
+
+
+def test_player_switches_at_the_revolutions_end_and_repeats() -> None:
+    player = DrivePlayer(1)
+    state, out = player.play(player.initial(), 3, live=True)
+    np.testing.assert_array_equal(out, [[0, 0, 0]])  # nothing queued: zeros
+    state = player.queue(state, np.array([[1.0, 2.0, 3.0, 4.0]]))
+    state, out = player.play(state, 6, live=True)
+    np.testing.assert_array_equal(out, [[1, 2, 3, 4, 1, 2]])  # then repeated
+    state = player.queue(state, np.array([[7.0, 8.0]]))
+    state, out = player.play(state, 5, live=True)
+    np.testing.assert_array_equal(out, [[3, 4, 7, 8, 7]])  # the new one from the boundary
+    state, out = player.play(state, 3, live=False)
+    np.testing.assert_array_equal(out, [[0, 0, 0]])
+    state, out = player.play(state, 2, live=True)
+    np.testing.assert_array_equal(out, [[7, 8]])  # its timing ran on while zeroed
+    with pytest.raises(ValueError, match="expected"):
+        player.queue(state, np.zeros((3, 4)))
+
+
+# --------------------------------------------------------------------------------------
+# The live node on a fake driver
+# --------------------------------------------------------------------------------------
+def test_live_node_publishes_angle_domain_blocks_of_the_stream() -> None:
+    driver = FakeDriver()
+    node = live_node(driver)
+    blocks = [node.step() for _ in range(60 * SPR // BLOCK)]
+    assert [b.first_index for b in blocks] == list(range(0, 60 * SPR, BLOCK))
+    assert all(math.isclose(b.angle_rad, 2 * math.pi * b.first_index / SPR) for b in blocks)
+    samples = np.concatenate([b.samples for b in blocks], axis=1)
+    speeds = np.array([b.speed_rpm for b in blocks[::SPR // BLOCK]])
+    assert np.all(np.abs(speeds / 600.0 - 1) < 0.025)  # the wander, measured
+    domain = AngleDomain(samples=samples, samples_per_rev=SPR, speed_rpm=speeds,
+                         start_s=np.array([b.time_s for b in blocks[::SPR // BLOCK]]),
+                         first_rev=0)
+    peak, coherence = mesh_peak_and_coherence(domain, teeth=TEETH)
+    assert abs(peak - TEETH) <= 0.02 and coherence >= 0.95
+    info = node.info()
+    assert [c.name for c in info.channels] == ["ai0", "ai1", "ai2"]
+    assert info.next_index == 60 * SPR and abs(info.speed_rpm / 600.0 - 1) < 0.025
+    assert driver.output().shape == (3, driver.position)  # an output sample per input sample
+
+
+def test_drives_are_written_as_volts_and_the_watchdog_zeroes_them() -> None:
+    driver = FakeDriver()
+    node = live_node(driver, timeout_s=0.5)
+    forces = np.stack([np.full(SPR, 100.0), np.linspace(-500, 500, SPR), np.full(SPR, 5e3)])
+    node.step(forces)  # at clock 0; the first revolutions take 1.4 s of input
+    assert driver.kicks == 1 and node.drives_clipped == 1  # 5 kN > allocator.max_force_n
+    out = driver.output()
+    rev = drive_samples(SCALING.volts(forces)[0], period_s=0.1, fs_hz=FS)  # 600 rpm
+    live = 24 * READ  # the read that reaches 0.5 s is zeroed: within one read of the timeout
+    np.testing.assert_array_equal(out[:, :live], np.tile(rev, (1, 5))[:, :live])
+    assert np.all(out[:, live:] == 0.0) and node.watchdog.trips == 1
+    assert rev[2].max() == 10.0  # 5 kN clipped to 1 kN, 10 V
+    written = out.shape[1]
+    node.step(2 * forces)  # a valid drive again: live
+    while driver.output().shape[1] < written + 2 * READ:
+        node.step()
+    assert not node.watchdog.expired and driver.kicks == 2
+    assert np.any(driver.output()[:, written:] != 0.0)
+    node.close()
+    assert driver.closed
+
+
+def test_a_driver_without_outputs_ignores_the_drives() -> None:
+    driver = FakeDriver(outputs=0)
+    node = live_node(driver)
+    node.step(np.zeros((3, SPR)))
+    assert node.drive_outcome() == "ignored" and node.info().drives_ignored == 1
+    assert driver.written == [] and driver.kicks == 0
+
+
+def test_a_failing_device_is_one_line() -> None:
+    node = live_node(FakeDriver(duration_s=1.0))  # less than one tracking window
+    with pytest.raises(DeviceError, match="ran out"):
+        node.step()
+
+
+# --------------------------------------------------------------------------------------
+# The options' wiring, with the fake in place of the device
+# --------------------------------------------------------------------------------------
+def parse(*argv: str) -> object:
+    return build_parser().parse_args(["run", "daq", *argv])
+
+
+def test_live_from_args_wires_the_options_and_the_config() -> None:
+    cfg = override(Config(), daq={"drive_n_per_v": 50.0, "drive_watchdog_s": 0.25},
+                   allocator={"max_force_n": 200.0})
+    args = parse("--source", "nidaqmx:Dev1", "--channels", "ai0:2", "--fs-hz", str(FS),
+                 "--mesh-order", str(TEETH), "--shaft-rpm", "600", "--scale", "2,3,4")
+    driver = FakeDriver()
+    node = live_from_args(args, cfg, driver=driver)  # type: ignore[arg-type]
+    info = node.info()
+    assert [c.sensitivity for c in info.channels] == [2.0, 3.0, 4.0]
+    assert info.samples_per_rev == 512 and info.block_samples == 64
+    node.step(np.full((3, SPR), 1000.0))
+    assert node.drives_clipped == 1  # 1000 N > 200 N
+    assert np.allclose(driver.output()[:, 0], 200.0 / 50.0)  # 4 V
+    with pytest.raises(ValueError, match="--loop is for recordings"):
+        live_from_args(parse("--source", "nidaqmx:Dev1", "--channels", "ai0", "--fs-hz",
+                             "1000", "--loop"), cfg, driver=FakeDriver())  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="needs --channels"):
+        live_from_args(parse("--source", "nidaqmx:Dev1"), cfg)  # type: ignore[arg-type]
+    closed = FakeDriver()
+    with pytest.raises(ValueError, match="--scale has 2 values for 3"):
+        live_from_args(parse("--source", "nidaqmx:Dev1", "--channels", "ai0:2", "--fs-hz",
+                             str(FS), "--scale", "1,2"), cfg, driver=closed)  # type: ignore[arg-type]
+    assert closed.closed  # a refused node releases its device
+
+
+# --------------------------------------------------------------------------------------
+# The failure paths, for real (subprocesses)
+# --------------------------------------------------------------------------------------
+LIVE = {"nidaqmx": ("nidaqmx:Dev1", "nidaqmx", "meshguard[nidaqmx]"),
+        "sounddevice": ("sounddevice:0", "sounddevice", "meshguard[sound]")}
+
+
+def installed(package: str) -> bool:
+    return importlib.util.find_spec(package) is not None
+
+
+def one_line(*argv: str) -> str:
+    done = meshguard("run", "daq", *argv)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, \
+        done.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("scheme", LIVE)
+def test_without_the_package_one_line_names_the_extra(scheme: str) -> None:
+    source, package, extra = LIVE[scheme]
+    if installed(package):
+        pytest.skip(f"{package} is installed: the missing-package path cannot run here")
+    line = one_line("--source", source, "--channels", "ai0,ai1,ai2", "--fs-hz", "25600")
+    assert f"pip install '{extra}'" in line and source in line
+
+
+@pytest.mark.parametrize("scheme", LIVE)
+def test_without_the_device_one_line_names_it_and_what_was_found(scheme: str) -> None:
+    source, package, extra = LIVE[scheme]
+    if not installed(package):
+        pytest.skip(f"{package} is not installed (pip install '{extra}'): the no-device "
+                    "path needs the package")
+    args = ("--channels", "ai0,ai1,ai2", "--fs-hz", "25600") if scheme == "nidaqmx" else ()
+    line = one_line("--source", source, *args)
+    assert source in line
+    found = ("NI-DAQmx driver is not usable", "devices found") if scheme == "nidaqmx" else \
+        ("PortAudio library not found", "devices found")
+    assert any(f in line for f in found), line
