@@ -9,9 +9,12 @@ each window:
 1. the shaft angle ``θ_w(t)`` of the window, as :func:`~common.order_tracking.order_track`
    computes it (tacho edges, the mesh harmonic's phase, or the constant nominal speed);
 2. stitched to the stream's angle: ``θ(t) = θ_w(t) + c``, ``c`` the median of
-   ``θ_prev(t) - θ_w(t)`` over the knots the window shares with the previous one (for
-   ``tacho`` rounded to whole pulses ``1 / pulses_per_rev``; the first window has
-   ``c = 0``, so the stream's angle zero is the whole-record tracker's on the same signal);
+   ``θ_prev(t) - θ_w(t)`` at 65 times across the span the window shares with the previous
+   one, both inside their margins (step 3), where both are accurate, rounded to whole pulses ``1 /
+   pulses_per_rev`` (``tacho``: edge ``i`` is at ``i / P`` in every window) or whole teeth
+   ``1 / N`` (``mesh``: each window's phase is the mesh line's own, modulo 2π), so the
+   windows' errors do not add up; the first window has ``c = 0``, so the stream's angle
+   zero is the whole-record tracker's on the same signal;
 3. the whole revolutions ``r`` with ``θ(t) ∈ [r, r + 1]`` inside the window's knots less a
    margin at each end (``(1 + 20 / samples_per_rev)`` slow revolutions: the cubic spline's
    ends and the anti-alias FIR's half length, ``≈ 18.1 / samples_per_rev`` revolutions at
@@ -19,18 +22,20 @@ each window:
    :func:`~common.order_tracking.read_revolutions`;
 4. the samples kept for the next window: from ``t(r_next) - margin - lead`` on, ``lead``
    the part of a window the tracker cannot use at its start (mesh: the ``⌈2 /
-   bandwidth_orders⌉`` revolutions it trims and 0.1 more, over its knots' spacing; tacho:
-   one pulse at the slowest speed).
+   bandwidth_orders⌉`` revolutions it trims; tacho: one pulse at the slowest speed; none:
+   nothing), and 0.1 slow revolution more (the mesh knots' spacing, the first sample).
 
 A window spans ``2 (lead + margin)`` plus ``hop_revs`` slow revolutions, so each one advances
 by at least ``hop_revs - 1`` revolutions; the latency from a sample to its revolution is
 at most one window (mesh, N = 16, 600 rpm, defaults: 14 revolutions, 1.4 s).
 
-Differences from the whole record (measured in ``tests/test_order_stream.py``): the angle
-agrees within 0.01° (tacho; the edges are the same, the spline ends differ) and, for mesh,
-up to a whole number of teeth ``k / N`` rev at the origin (the unwrapped phase's branch at
-the first window's start) and 0.05° after; the anti-alias low-pass's cut-off follows each
-window's slowest revolution instead of the record's. Errors of the whole-record tracker
+Differences from the whole record (measured in ``tests/test_order_stream.py``, fs 6.4 kHz,
+512 samples/rev): tacho, the same edges -- revolution start times within 10⁻⁹ s and
+band-limited samples within 10⁻³ of their rms (the spline's ends differ); mesh (N = 16,
+±2 % wander at 0.5 Hz), the angle within 0.13° of the whole record's, 0.085° rms from the
+true angle (the whole record: 0.096°), samples within 2.2 % rms; constant speed, within
+10⁻⁶. The anti-alias low-pass's cut-off follows each window's slowest revolution instead
+of the record's. Errors of the whole-record tracker
 (:class:`~common.order_tracking.TachoPulseError`, ``SpeedRangeError``,
 ``TrackingLostError``) are raised by the window that meets them; the stream cannot go on
 after one (its angle is lost), a new one starts with :meth:`OrderStream.initial`.
@@ -61,7 +66,9 @@ __all__ = ["OrderStream", "StreamState"]
 
 FloatArray = NDArray[np.float64]
 FIR_HALF_REVS = 20.0  # > 18.1 / samples_per_rev revolutions (module docstring), per spr
-KNOT_SLACK_REVS = 0.1  # > the mesh knots' spacing (1/64 rev): the first knot after the trim
+OFFSET_POINTS = 65  # times at which two windows' angles are compared (step 2)
+KNOT_SLACK_REVS = 0.1  # kept beyond lead + margin: > the mesh knots' spacing (1/64 rev), the
+# first sample (the cubic reads start at sample 1) and rounding
 
 
 @dataclass(frozen=True)
@@ -151,10 +158,9 @@ class OrderStream:
     @property
     def lead_s(self) -> float:
         """The start of a window without knots, s (module docstring, step 4)."""
-        if self.mode == "mesh":  # the trimmed revolutions, and the knots' spacing
+        if self.mode == "mesh":  # the trimmed revolutions
             assert self.nominal_speed_rpm is not None
-            return (math.ceil(2.0 / self.bandwidth_orders) + KNOT_SLACK_REVS) / (
-                self.nominal_speed_rpm / 60.0)
+            return math.ceil(2.0 / self.bandwidth_orders) / (self.nominal_speed_rpm / 60.0)
         if self.mode == "tacho":
             return 1.0 / (self.pulses_per_rev * self.slow_hz)
         return 0.0
@@ -215,17 +221,21 @@ class OrderStream:
                               nominal_speed_rpm=self.nominal_speed_rpm)
 
     def _offset(self, previous: ShaftAngle | None, times_s: FloatArray,
-                angles_rev: FloatArray) -> float:
-        """``c`` of the module docstring: the angle carried over from the previous window."""
+                angles_rev: FloatArray, valid_from_s: float) -> float:
+        """``c`` of the module docstring: the angle carried over from the previous window,
+        from the knots both windows hold inside their margins (``previous`` is kept to its
+        own; this window's start at ``valid_from_s``), where both are accurate."""
         if previous is None:
             return 0.0
-        shared = (times_s >= previous.times_s[0]) & (times_s <= previous.times_s[-1])
-        if not np.any(shared):
-            raise OrderTrackingError("a window shares no knot with the previous one")
-        c = float(np.median(np.interp(times_s[shared], previous.times_s, previous.angles_rev)
-                            - angles_rev[shared]))
-        return round(c * self.pulses_per_rev) / self.pulses_per_rev if self.mode == "tacho" \
-            else c
+        lo = max(previous.times_s[0], valid_from_s, times_s[0])
+        hi = min(previous.times_s[-1], times_s[-1])
+        if not hi > lo:
+            raise OrderTrackingError("a window shares no time with the previous one")
+        grid = np.linspace(lo, hi, OFFSET_POINTS)
+        c = float(np.median(np.interp(grid, previous.times_s, previous.angles_rev)
+                            - np.interp(grid, times_s, angles_rev)))
+        step = {"tacho": self.pulses_per_rev, "mesh": self.mesh_order}.get(self.mode)
+        return c if step is None else round(c * step) / step
 
     def _window(self, state: StreamState, n: int) -> tuple[StreamState, AngleDomain]:
         """Process ``state.samples[:, :n]`` (steps 1–4 of the module docstring)."""
@@ -239,11 +249,11 @@ class OrderStream:
                 nominal_speed_rpm=self.nominal_speed_rpm,
                 bandwidth_orders=self.bandwidth_orders)
         own = self._window_angle(x, reference or 0)
-        c = self._offset(state.angle, own.times_s + t0, own.angles_rev)
+        lo_s = max(own.times_s[0], 1.0 / self.fs_hz) + self.margin_s
+        hi_s = min(own.times_s[-1], (n - 3) / self.fs_hz) - self.margin_s
+        c = self._offset(state.angle, own.times_s + t0, own.angles_rev, lo_s + t0)
         angle = ShaftAngle(times_s=own.times_s, angles_rev=own.angles_rev + c,
                            interpolation=own.interpolation)
-        lo_s = max(angle.times_s[0], 1.0 / self.fs_hz) + self.margin_s
-        hi_s = min(angle.times_s[-1], (n - 3) / self.fs_hz) - self.margin_s
         lo, hi = np.interp([lo_s, hi_s], angle.times_s, angle.angles_rev)
         first = math.ceil(lo) if state.next_rev is None else state.next_rev
         if first < math.ceil(lo):
@@ -260,9 +270,13 @@ class OrderStream:
         if self.mode != "tacho":
             check_speeds(part.speed_rpm, part.start_s + t0, self.min_speed_rpm,
                          self.max_speed_rpm)
-        keep_s = float(angle.times_at(np.array([float(last)]))[0]) - self.margin_s - self.lead_s
+        keep_s = (float(angle.times_at(np.array([float(last)]))[0]) - self.margin_s
+                  - self.lead_s - KNOT_SLACK_REVS / self.slow_hz)
         keep = min(max(math.floor(keep_s * self.fs_hz), 1), n - 1)
-        stream_angle = ShaftAngle(times_s=angle.times_s + t0, angles_rev=angle.angles_rev,
+        inside = np.flatnonzero((angle.times_s >= lo_s) & (angle.times_s <= hi_s))
+        kept = slice(max(inside[0] - 1, 0), inside[-1] + 2) if inside.size else slice(None)
+        stream_angle = ShaftAngle(times_s=angle.times_s[kept] + t0,
+                                  angles_rev=angle.angles_rev[kept],
                                   interpolation=angle.interpolation)
         state = StreamState(samples=state.samples[:, keep:], start=state.start + keep,
                             angle=stream_angle, next_rev=last, reference=reference)

@@ -84,9 +84,10 @@ def test_mesh_stream_tracks_a_wander_like_the_whole_record() -> None:
     live = stream(x, 1000, reference_channel=0, **MESH)
     revs = live.first_rev + np.arange(live.revolutions)
     versus_whole = np.interp(live.start_s, whole_angle.times_s, whole_angle.angles_rev) - revs
-    assert np.max(np.abs(versus_whole)) * 360 < 0.45  # same origin, within 0.45°
+    assert np.max(np.abs(versus_whole)) * 360 < 0.2  # same origin; measured 0.13°
     versus_true = np.interp(live.start_s, t, theta) - revs
-    assert np.ptp(versus_true) * 360 < 0.8  # whole record: 0.42° (±0.27°)
+    assert np.ptp(versus_true) * 360 < 0.55  # measured 0.46°, the whole record's 0.42°
+    assert np.std(versus_true) * 360 < 0.1  # no drift from window to window: 0.085° rms
     peak, coherence = mesh_peak_and_coherence(live, teeth=TEETH)
     assert abs(peak - TEETH) <= 0.02 and coherence >= 0.95
 
@@ -98,7 +99,18 @@ def test_mesh_stream_samples_match_the_whole_record() -> None:
     live = stream(x, 997, **MESH)
     sa, sb = common_revs(live, whole)
     diff = live.samples[:, sa] - whole.samples[:, sb]
-    assert np.sqrt(np.mean(diff**2)) < 0.1 * np.std(whole.samples)  # angles within ~0.3°
+    assert np.sqrt(np.mean(diff**2)) < 0.04 * np.std(whole.samples)  # measured 0.022
+
+
+def test_constant_speed_stream_is_the_whole_record() -> None:
+    _, theta = wander(0.0, duration_s=6.0)
+    x = band_limited(theta)[None]
+    options = {"mode": "none", "nominal_speed_rpm": 600.0}
+    whole = ot.order_track(x, fs_hz=FS, samples_per_rev=SPR, **options)  # type: ignore[arg-type]
+    live = stream(x, 500, **options)
+    sa, sb = common_revs(live, whole)
+    assert np.max(np.abs(live.samples[:, sa] - whole.samples[:, sb])) < 1e-6
+    np.testing.assert_allclose(live.speed_rpm, 600.0, rtol=1e-9)
 
 
 @settings(max_examples=10, deadline=None)

@@ -1,6 +1,7 @@
-"""The sensor-node interface: one contract over the simulated plant and replays of CSV, WAV
-and TDMS recordings (contiguous indices, the angle of every block, rows as described, drives
-applied or counted as ignored, a clean end), and what is particular to a replay."""
+"""The sensor-node interface: one contract over the simulated plant, replays of CSV, WAV
+and TDMS recordings and the live node on a fake driver object (contiguous indices, the angle
+of every block, rows as described, drives applied or counted as ignored, a clean end), and
+what is particular to a replay."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from common import sensor_node as sn
 from common.config import Config
 from common.order_tracking import order_track
 from common.recordings import read_recording
+from tests.test_live_daq import FakeDriver, live_node
 from tests.test_order_tracking import FS, TEETH, gear_signal, run_up, tacho_signal, wander, write
 
 SPR = 512
@@ -37,6 +39,7 @@ NODES: dict[str, Callable[[Path], sn.SensorNode]] = {
     **{f"replay-{fmt}": (lambda p, fmt=fmt: sn.open_replay(
         wander_file(p, fmt), tracking=MESH, samples_per_rev=SPR, block_samples=BLOCK,
         fs_hz=FS if fmt == "csv" else None)) for fmt in ("csv", "wav", "tdms")},
+    "live-fake-driver": lambda _: live_node(FakeDriver()),
 }
 
 
@@ -62,6 +65,7 @@ def test_contract(tmp_path: Path, make: Callable[[Path], sn.SensorNode]) -> None
     assert after.next_index == expected
     counted = after.drives_applied if node.drive_outcome() == "applied" else after.drives_ignored
     assert counted == 3 and after.drives_applied + after.drives_ignored == 3
+    node.close()  # a clean end
 
 
 def test_replay_streams_the_tracked_recording_and_ends(tmp_path: Path) -> None:

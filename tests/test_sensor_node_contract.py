@@ -1,10 +1,18 @@
 """The sensor-node contract over the bus: the plant and the DAQ bridge replaying each format
 (csv, wav, tdms, mcap) as real processes on a real router -- the same message types,
 contiguous seq and sample index, sensor/info answered, liveliness declared, drives accepted
-(plant) or explicitly ignored (replay), a clean stop."""
+(plant) or explicitly ignored (replay), a clean stop.
+
+The live sources join on a bench only (opt-in, skipped otherwise with the reason):
+``MESHGUARD_LIVE_NIDAQMX=Dev1`` runs ``--source nidaqmx:Dev1`` and
+``MESHGUARD_LIVE_SOUNDDEVICE=0`` ``--source sounddevice:0``, with the options of
+``MESHGUARD_LIVE_NIDAQMX_ARGS`` / ``MESHGUARD_LIVE_SOUNDDEVICE_ARGS`` (defaults in
+:data:`LIVE_ARGS`: constant-speed tracking, so no running gearbox is needed)."""
 
 from __future__ import annotations
 
+import os
+import shlex
 import signal
 import time
 from collections.abc import Callable
@@ -59,6 +67,25 @@ NODES: dict[str, Callable[[Path], tuple[str, ...]]] = {
 }
 
 
+LIVE_ARGS = {"nidaqmx": "--channels ai0:2 --fs-hz 25600 --order-tracking none --shaft-rpm 600",
+             "sounddevice": "--order-tracking none --shaft-rpm 600"}
+
+
+def live(scheme: str) -> object:
+    """The live source ``scheme`` as a parameter, skipped unless its device is named."""
+    env = f"MESHGUARD_LIVE_{scheme.upper()}"
+    device = os.environ.get(env)
+    options = shlex.split(os.environ.get(f"{env}_ARGS", LIVE_ARGS[scheme]))
+    return pytest.param(lambda _: ("run", "daq", "--source", f"{scheme}:{device}", *options),
+                        id=scheme, marks=pytest.mark.skipif(
+                            device is None, reason=f"no {scheme} device: set {env}=DEVICE "
+                                                   "on a bench (docs/daq.md, Live hardware)"))
+
+
+PARAMS = [*(pytest.param(make, id=name) for name, make in NODES.items()),
+          live("nidaqmx"), live("sounddevice")]
+
+
 def sensor_info(client: zenoh.Session) -> SensorInfo:
     found: list[SensorInfo] = []
 
@@ -70,7 +97,7 @@ def sensor_info(client: zenoh.Session) -> SensorInfo:
     return found[0]
 
 
-@pytest.mark.parametrize("args", NODES.values(), ids=NODES.keys())
+@pytest.mark.parametrize("args", PARAMS)
 def test_contract(router: str, client: zenoh.Session, session_as: SessionAs, spawn: Spawn,
                   tmp_path: Path, args: Callable[[Path], tuple[str, ...]]) -> None:
     inbox = Inbox("test", maxsize=100000)
@@ -81,10 +108,12 @@ def test_contract(router: str, client: zenoh.Session, session_as: SessionAs, spa
     wait_alive(client, RIG, service, timeout=60)
     info = sensor_info(client)
     assert info.source == service and info.samples_per_rev == 512 and info.speed_rpm > 0
+    rows = len(info.channel_names)
     drive = ActuatorDrive(rig=RIG, seq=0, rev=10_000, forces=np.zeros((3, 512)),
                           command_seq=-1)
     # as the allocator: the only identity the router lets put a drive
     session_as("allocator").put(keys.topic(RIG, keys.ACTUATOR_DRIVE), drive.encode())
+    inbox.drain()  # the 24 blocks below come after the drive (an unpaced device is quick)
     blocks: list[SampleBlock] = []
 
     def enough() -> bool:
@@ -99,10 +128,16 @@ def test_contract(router: str, client: zenoh.Session, session_as: SessionAs, spa
     assert [b.seq for b in blocks] == list(range(blocks[0].seq, blocks[0].seq + len(blocks)))
     firsts = [b.first_index for b in blocks]
     assert firsts == list(range(firsts[0], firsts[0] + 64 * len(blocks), 64))
-    assert all(b.samples.shape == (3, 64) and np.all(np.isfinite(b.samples)) for b in blocks)
+    assert all(b.samples.shape == (rows, 64) and np.all(np.isfinite(b.samples))
+               for b in blocks)
     log = (tmp_path / "proc0.log").read_text()
+    source = argv[3] if service == "daq" else service
     if service == "plant":
         assert "1 drives" in log  # accepted (and scheduled)
+    elif source.startswith(("nidaqmx:", "sounddevice:")):  # applied where it has outputs
+        outcome = "applied" if source.startswith("nidaqmx:") or \
+            "received and applied" in log else "ignored"
+        assert f"received and {outcome}" in log and f"1 drives received and {outcome}" in log
     else:
         assert "received and ignored" in log and "1 drives received and ignored" in log
     alive = client.liveliness().get(keys.alive(RIG, service), timeout=2.0)
