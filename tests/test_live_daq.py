@@ -9,10 +9,16 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
+from common import keys
+from common.bus import Inbox
 from common.config import Config, override
 from common.live_daq import (
     DrivePlayer,
@@ -28,12 +34,16 @@ from common.live_daq import (
     sound_channels,
 )
 from common.live_node import DeviceError, LiveNode
+from common.messages import ActuatorDrive
 from common.order_stream import OrderStream
 from common.order_tracking import AngleDomain
 from services.cli import build_parser
+from services.daq import service as daq_service
 from services.daq_options import live_from_args
+from tests.conftest import SessionAs, wait_alive
 from tests.test_export import meshguard
 from tests.test_order_tracking import FS, SPR, TEETH, gear_signal, mesh_peak_and_coherence, wander
+from tests.test_record import wait_for
 
 BLOCK = 64
 READ = 128  # samples per acquisition (0.02 s at FS)
@@ -42,12 +52,16 @@ READ = 128  # samples per acquisition (0.02 s at FS)
 class FakeDriver:
     """A :class:`common.live_node.LiveDriver` on a synthetic gear: ``rows`` accelerometers
     (:func:`tests.test_order_tracking.gear_signal`) at the shaft angle of a ±2 % speed wander
-    around 600 rpm, read in order; what the node writes, kicks and closes is recorded."""
+    around 600 rpm, read in order (at once, or ``pace`` × real time like a device's sample
+    clock); what the node writes, kicks and closes is recorded."""
 
-    def __init__(self, *, rows: int = 3, outputs: int = 3, duration_s: float = 30.0) -> None:
+    def __init__(self, *, rows: int = 3, outputs: int = 3, duration_s: float = 30.0,
+                 pace: float | None = None) -> None:
         _, theta = wander(0.02, duration_s=duration_s)
         self.signal = np.stack([gear_signal(theta, teeth=TEETH, seed=s) for s in range(rows)])
         self._outputs = outputs
+        self._pace = pace
+        self._started: float | None = None
         self.position = 0
         self.written: list[np.ndarray] = []
         self.kicks = 0
@@ -72,6 +86,10 @@ class FakeDriver:
     def read(self, n: int) -> np.ndarray:
         if self.position + n > self.signal.shape[1]:
             raise DeviceError("fake: the signal ran out")
+        if self._pace is not None:  # the sample clock: n more samples take n / fs
+            self._started = self._started or time.monotonic()
+            due = self._started + (self.position + n) / (FS * self._pace)
+            threading.Event().wait(max(0.0, due - time.monotonic()))
         out = self.signal[:, self.position:self.position + n]
         self.position += n
         return out
@@ -290,6 +308,34 @@ def test_live_from_args_wires_the_options_and_the_config() -> None:
         live_from_args(parse("--source", "nidaqmx:Dev1", "--channels", "ai0:2", "--fs-hz",
                              str(FS), "--scale", "1,2"), cfg, driver=closed)  # type: ignore[arg-type]
     assert closed.closed  # a refused node releases its device
+
+
+def test_the_bridge_applies_bus_drives_to_the_live_node_and_closes_it(
+        router: str, client: zenoh.Session, session_as: SessionAs, creds: Path) -> None:
+    """The daq service over a real router with the live node on a fake driver: blocks out,
+    a drive from the allocator's identity in, as volts on the outputs, a clean stop."""
+    cfg = override(Config(), rig="rig1", bus={"router_endpoint": router})
+    driver = FakeDriver(duration_s=60.0, pace=4.0)
+    node = live_node(driver, timeout_s=30.0)
+    inbox = Inbox("test", maxsize=100000)
+    client.declare_subscriber(keys.topic("rig1", keys.SENSOR_ACCEL), inbox.callback)
+    stop, done = threading.Event(), []
+    thread = threading.Thread(target=lambda: done.append(
+        daq_service.run(cfg, node, 0.0, stop, creds)))
+    thread.start()
+    try:
+        wait_alive(client, "rig1", "daq", timeout=30)
+        wait_for(lambda: any(True for _ in inbox.drain()), 30, "a first sample block")
+        drive = ActuatorDrive(rig="rig1", seq=0, rev=10, forces=np.full((3, SPR), 200.0),
+                              command_seq=0)
+        session_as("allocator").put(keys.topic("rig1", keys.ACTUATOR_DRIVE), drive.encode())
+        wait_for(lambda: np.any(driver.output() != 0.0), 30, "the drive on the outputs")
+        assert set(np.unique(driver.output())) == {0.0, 2.0}  # 200 N at 100 N/V
+        assert node.info().drives_applied == 1 and driver.kicks == 1
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    assert done == [0] and driver.closed
 
 
 # --------------------------------------------------------------------------------------
