@@ -42,7 +42,15 @@ from services.daq import service as daq_service
 from services.daq_options import live_from_args
 from tests.conftest import SessionAs, wait_alive
 from tests.test_export import meshguard
-from tests.test_order_tracking import FS, SPR, TEETH, gear_signal, mesh_peak_and_coherence, wander
+from tests.test_order_tracking import (
+    FS,
+    SPR,
+    TEETH,
+    gear_signal,
+    mesh_peak_and_coherence,
+    tacho_signal,
+    wander,
+)
 from tests.test_record import wait_for
 
 BLOCK = 64
@@ -56,9 +64,10 @@ class FakeDriver:
     clock); what the node writes, kicks and closes is recorded."""
 
     def __init__(self, *, rows: int = 3, outputs: int = 3, duration_s: float = 30.0,
-                 pace: float | None = None) -> None:
+                 pace: float | None = None, tacho: bool = False) -> None:
         _, theta = wander(0.02, duration_s=duration_s)
-        self.signal = np.stack([gear_signal(theta, teeth=TEETH, seed=s) for s in range(rows)])
+        self.signal = np.stack([gear_signal(theta, teeth=TEETH, seed=s) for s in range(rows)]
+                               + ([tacho_signal(theta)] if tacho else []))
         self._outputs = outputs
         self._pace = pace
         self._started: float | None = None
@@ -336,6 +345,19 @@ def test_the_bridge_applies_bus_drives_to_the_live_node_and_closes_it(
         stop.set()
         thread.join(timeout=30)
     assert done == [0] and driver.closed
+
+
+def test_live_tacho_tracking_reads_the_tacho_and_publishes_the_rest() -> None:
+    args = parse("--source", "nidaqmx:Dev1", "--channels", "ai0,ai1,ai2", "--fs-hz", str(FS),
+                 "--order-tracking", "tacho", "--tacho-channel", "ai3", "--scale", "2",
+                 "--shaft-rpm", "600")
+    node = live_from_args(args, Config(), driver=FakeDriver(tacho=True))  # type: ignore[arg-type]
+    assert [(c.name, c.sensitivity) for c in node.info().channels] == [
+        ("ai0", 2.0), ("ai1", 2.0), ("ai2", 2.0)]  # the tacho (ai3) is read, not published
+    blocks = [node.step() for _ in range(20 * SPR // BLOCK)]
+    speeds = np.array([b.speed_rpm for b in blocks])
+    assert np.all(np.abs(speeds / 600.0 - 1) < 0.021) and np.ptp(speeds) > 5  # the wander
+    assert all(b.samples.shape == (3, BLOCK) for b in blocks)
 
 
 # --------------------------------------------------------------------------------------
