@@ -21,17 +21,18 @@ import queue
 import threading
 import time
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import zenoh
 
-from . import keys
+from . import health, keys
 from .connect import open_client
 from .credentials import client_config_for
 from .messages import (
+    Health,
     Message,
     MessageError,
     SampleBlock,
@@ -102,9 +103,11 @@ class Rejects:
         self.service = service
         self.counts: Counter[str] = Counter()
         self._last_log: dict[str, float] = {}
+        self.last: health.Stamped | None = None  # the last reject (its health's last error)
 
     def add(self, reason: str, detail: str) -> None:
         self.counts[reason] += 1
+        self.last = (time.time_ns(), health.clip(f"rejected ({reason}): {detail}"))
         now = time.monotonic()
         if now - self._last_log.get(reason, -LOG_INTERVAL_S) >= LOG_INTERVAL_S:
             self._last_log[reason] = now
@@ -201,6 +204,10 @@ class Inbox:
             except queue.Empty:
                 return
 
+    def counts(self) -> health.InboxCounts:
+        """What this inbox counted so far (read from any thread)."""
+        return health.InboxCounts(dict(self.rejects.counts), self.seq.gaps, self.overflow)
+
     def decode(self, item: Received, cls: type[M], *, check_seq: bool = True) -> M | None:
         """Validate ``item`` as ``cls`` (its ``rig`` the key's, its ``seq`` new for its
         epoch); on failure count and log the reason, return None."""
@@ -271,6 +278,47 @@ class QueryInbox:
                 return
 
 
+class HealthResponder(QueryInbox):
+    """Answers health queries on a thread of its own, never the service's loop: the zenoh
+    handler only enqueues (bounded, overflow dropped); the thread replies on ``key`` with
+    ``build(n)``'s encoding, the n-th health message (n = 0, 1, … its ``seq``)."""
+
+    def __init__(self, key: str, build: Callable[[int], Health]) -> None:
+        super().__init__(maxsize=16)
+        self.key = key
+        self.wakeup = self._wake = Wakeup()
+        self._build = build
+        self._seq = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name=f"health {key}", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(self._stop, 1.0)
+            for query in self.drain():
+                with query:
+                    if not self._stop.is_set():
+                        self._answer(query)
+
+    def _answer(self, query: Query) -> None:
+        try:
+            payload = self._build(self._seq).encode()
+        except (TypeError, ValueError) as exc:  # a counter hook gave something unsendable
+            log.error("health of %s: cannot answer: %s", self.key, exc)
+            query.reply_err(str(exc).encode())
+            return
+        self._seq += 1
+        if not reply_on(query, self.key, payload):
+            log.debug("health of %s: the reply was not accepted", self.key)
+
+    def close(self) -> None:
+        """Stop the thread (pending queries are finalised unanswered)."""
+        self._stop.set()
+        self._wake.notify()
+        self._thread.join(timeout=5.0)
+
+
 class SampleInbox(Inbox):
     """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
 
@@ -306,6 +354,10 @@ class SampleInbox(Inbox):
     def backlog_samples(self) -> int:
         """Samples waiting in the queue (approximate: block size from the last block)."""
         return self._q.qsize() * self.last_block_samples
+
+    def counts(self) -> health.InboxCounts:
+        return replace(super().counts(), stream_restarts=self.restarts,
+                                   incomplete_revs=self.assembler.dropped)
 
     @property
     def lost(self) -> int:
@@ -397,7 +449,15 @@ class Bus(Protocol):
             ) -> list[Reply]:
         """Query ``meshguard/<rig>/<topic>?<parameters>``; every reply within ``timeout`` s."""
     def declare_alive(self) -> None:
-        """Declare ``meshguard/<rig>/alive/<service>/<pid>`` while the bus lives."""
+        """Declare ``meshguard/<rig>/alive/<service>/<pid>`` while the bus lives, after the
+        health queryable ``meshguard/<rig>/health/<service>`` (:meth:`health`, answered on a
+        thread of its own): a live token means the health query is answered."""
+    def add_counters(self, hook: Callable[[], Mapping[str, int]]) -> None:
+        """Add a service's own counters to its health (``hook`` is called on the health
+        thread: it must only read)."""
+    def health(self, seq: int = 0) -> Health:
+        """This process's health now: counters of every publisher and inbox of this bus,
+        the ``add_counters`` hooks', the last error."""
     def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
         """``(service, pid)`` of every live token of this rig (``service="*"``: all)."""
     def wait(self, stop: threading.Event, timeout: float) -> bool:
@@ -417,9 +477,45 @@ class _Wiring:
         self.service = service
         self.epoch = new_epoch()
         self.wakeup = Wakeup()
+        self.uptime = health.Uptime()
+        self.publishers: dict[str, NumberedPublisher] = {}
+        self.inboxes: list[Inbox] = []
+        self._counter_hooks: list[Callable[[], Mapping[str, int]]] = []
+        self._last_error = health.last_error_handler()
+        self._health: HealthResponder | None = None
 
     def _attach(self, inbox: Inbox | QueryInbox) -> None:
         inbox.wakeup = self.wakeup
+        if isinstance(inbox, Inbox):
+            self.inboxes.append(inbox)
+
+    def _numbered(self, topic: str, sink: Sink) -> NumberedPublisher:
+        pub = self.publishers[topic] = NumberedPublisher(sink, self.rig, self.epoch)
+        return pub
+
+    def _health_responder(self) -> HealthResponder:
+        self._health = HealthResponder(keys.health(self.rig, self.service), self.health)
+        return self._health
+
+    def _close_health(self) -> None:
+        if self._health is not None:
+            self._health.close()
+            self._health = None
+
+    def add_counters(self, hook: Callable[[], Mapping[str, int]]) -> None:
+        self._counter_hooks.append(hook)
+
+    def health(self, seq: int = 0) -> Health:
+        counts = health.counters({t: p.seq for t, p in list(self.publishers.items())},
+                                 [inbox.counts() for inbox in list(self.inboxes)],
+                                 [hook() for hook in self._counter_hooks])
+        last = health.latest(self._last_error.last,
+                             *(inbox.rejects.last for inbox in list(self.inboxes)))
+        return Health(rig=self.rig, epoch=self.epoch, seq=seq, service=self.service,
+                      pid=os.getpid(), uptime_s=self.uptime.seconds(),
+                      counters={k: float(v) for k, v in counts.items()},
+                      last_error=None if last is None else last[1],
+                      last_error_t_ns=None if last is None else last[0])
 
     def wait(self, stop: threading.Event, timeout: float) -> bool:
         return self.wakeup.wait(stop, timeout)
@@ -460,6 +556,7 @@ class ZenohBus(_Wiring):
         return self
 
     def close(self) -> None:
+        self._close_health()
         with self._lock:
             for entity in reversed(self._declared):
                 with contextlib.suppress(zenoh.ZError):  # already gone with a lost router
@@ -468,6 +565,8 @@ class ZenohBus(_Wiring):
             self.session.close()
 
     def declare_alive(self) -> None:
+        responder = self._health_responder()
+        self._declared.append(self.session.declare_queryable(responder.key, responder.callback))
         self._declared.append(self.session.liveliness().declare_token(
             keys.alive(self.rig, self.service, os.getpid())))
 
@@ -486,7 +585,7 @@ class ZenohBus(_Wiring):
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.DROP)
         self._declared.append(pub)
-        return NumberedPublisher(pub, self.rig, self.epoch)
+        return self._numbered(topic, pub)
 
     def queryable(self, topic: str, inbox: QueryInbox) -> None:
         self._attach(inbox)
@@ -625,6 +724,7 @@ class MemoryBus(_Wiring):
         return self
 
     def close(self) -> None:
+        self._close_health()
         net = self.network
         with net.lock:
             net.subscribers[:] = [s for s in net.subscribers if s not in self._subscribed]
@@ -636,8 +736,7 @@ class MemoryBus(_Wiring):
         self._tokens.clear()
 
     def publisher(self, topic: str, *, control: bool) -> NumberedPublisher:
-        return NumberedPublisher(_MemorySink(self.network, keys.topic(self.rig, topic)),
-                                 self.rig, self.epoch)
+        return self._numbered(topic, _MemorySink(self.network, keys.topic(self.rig, topic)))
 
     def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
         self._attach(inbox)
@@ -657,9 +756,13 @@ class MemoryBus(_Wiring):
         return self.network.get(_selector(self.rig, topic, parameters), timeout)
 
     def declare_alive(self) -> None:
+        responder = self._health_responder()
+        entry: tuple[str, QueryInbox] = (responder.key, responder)
+        self._queryables.append(entry)
         token = keys.alive(self.rig, self.service, os.getpid())
         self._tokens.append(token)
         with self.network.lock:
+            self.network.queryables.append(entry)
             self.network.tokens.append(token)
 
     def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:

@@ -19,6 +19,7 @@ MONITOR_ALERTS = "monitor/alerts"
 MONITOR_ALERT_HISTORY = "monitor/alerts/history"  # queryable .../history/**, replies below it
 MONITOR_TFD = "monitor/tfd"
 MONITOR_METRICS = "monitor/metrics"
+HEALTH = "health"  # queryable health/<service>: every service's own (messages.Health)
 
 
 def check_rig(rig: str) -> str:
@@ -43,6 +44,12 @@ def alive(rig: str, service: str = "*", pid: int | None = None) -> str:
     """Liveliness key ``meshguard/<rig>/alive/<service>/<pid>``; without ``pid`` the selector
     ``.../alive/<service>/*`` (``service="*"``: every service of the rig)."""
     return f"{ROOT}/{check_rig(rig)}/alive/{service}/{'*' if pid is None else pid}"
+
+
+def health(rig: str, service: str = "*") -> str:
+    """``meshguard/<rig>/health/<service>``: the key ``service`` answers its health query on
+    (``service="*"``: the selector of every service of the rig)."""
+    return f"{topic(rig, HEALTH)}/{service}"
 
 
 def parse_alive(key: str) -> tuple[str, str, int]:

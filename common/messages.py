@@ -708,6 +708,51 @@ class TfdFrame(Message):
             raise InvalidValue("image exceeds the float32 range it is sent in")
 
 
+MAX_HEALTH_COUNTERS = 128
+_COUNTER_NAME = re.compile(r"[a-z0-9_./-]{1,64}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Health(Message):
+    """The reply to a ``health/<service>`` query: how one service process is doing.
+
+    ``counters`` maps a name (``[a-z0-9_./-]{1,64}``, at most 128 of them) to a count since
+    the process started: a whole number in [0, 2⁶³ − 1], sent as a msgpack int and decoded as
+    a float like every map value (common/health.py names them). ``last_error`` is the text
+    (≤ 512 characters) of the last warning or error the process logged or the last message
+    it rejected, ``last_error_t_ns`` its wall-clock time (ns since the Unix epoch); nil when
+    there was none.
+    """
+
+    TYPE: ClassVar[str] = "health"
+    service: str
+    pid: int
+    uptime_s: float
+    counters: dict[str, float]
+    last_error: str | None = None
+    last_error_t_ns: int | None = None
+
+    def check(self) -> None:
+        super().check()
+        if not _RIG.fullmatch(self.service):
+            raise InvalidValue(f"service = {self.service!r} must match [a-z0-9-]{{1,32}}")
+        _int_range("pid", self.pid, 1, 2**31 - 1)
+        _range("uptime_s", self.uptime_s, 0.0, 1e10)
+        if len(self.counters) > MAX_HEALTH_COUNTERS:
+            raise InvalidValue(f"{len(self.counters)} counters, at most {MAX_HEALTH_COUNTERS}")
+        _finite_values("counters", self.counters)
+        for name, value in self.counters.items():
+            if not _COUNTER_NAME.fullmatch(name):
+                raise InvalidValue(f"counter name {name!r} must match [a-z0-9_./-]{{1,64}}")
+            if value != int(value) or not 0 <= value <= MAX_INT64:
+                raise InvalidValue(f"counters[{name}] = {value!r}: a whole number in "
+                                   f"[0, 2**63 - 1]")
+        if self.last_error is not None and len(self.last_error) > 512:
+            raise InvalidValue(f"last_error of {len(self.last_error)} characters, at most 512")
+        if self.last_error_t_ns is not None:
+            _int_range("last_error_t_ns", self.last_error_t_ns, 0, MAX_INT64)
+
+
 def tangential_channels(count: int = 3) -> dict[str, Any]:
     """The ``channel_*`` fields of :class:`SensorInfo` for ``count`` tangential accelerometers
     on the gear, row i at θ − 2πi/count (the report's three: 0°, 240°, 120°), in m/s²."""
@@ -720,7 +765,7 @@ def tangential_channels(count: int = 3) -> dict[str, Any]:
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     SampleBlock, SensorInfo, ActuatorDrive, ControlCommand, ControllerState, AllocatorState,
-    Alert, Metrics, TfdFrame,
+    Alert, Metrics, TfdFrame, Health,
 )
 BY_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 

@@ -169,9 +169,11 @@ def _add_up(sub: Subparsers) -> None:
 
 
 def _add_status(sub: Subparsers) -> None:
-    status = sub.add_parser("status", help="list the live services of each rig",
+    status = sub.add_parser("status", help="list the live services of each rig and their health",
                             description="List live services (rig, service, pid) from their "
-                                        "liveliness tokens.")
+                                        "liveliness tokens, with what each one's health "
+                                        "query answers: uptime, messages rejected, gaps, "
+                                        "the last error (--json: every counter).")
     _common(status, rig_help="rig id, or '*' for all rigs (default '*')")
     status.add_argument("--json", action="store_true", help="print JSON")
     status.add_argument("--timeout", type=positive_seconds, default=2.0,
@@ -431,6 +433,9 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    import time
+
+    from common import health
     from services import up
 
     cfg, rig = _config_and_rig_selector(args, default="*")
@@ -444,9 +449,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     elif not found:
         print(f"no live services for rig {rig!r} on {cfg.bus.router_endpoint}")
     else:
-        print(f"{'rig':12s} {'service':12s} pid")
-        for row in found:
-            print(f"{row['rig']!s:12s} {row['service']!s:12s} {row['pid']}")
+        print("\n".join(health.table(found, time.time_ns())))
     return 0
 
 

@@ -22,7 +22,8 @@ one router. What a user can rely on:
 - The plants finishing their ``--revs`` end the run. Ctrl-C / SIGTERM stop the services, then
   the router (SIGTERM, 10 s, SIGKILL); exit 0. A second Ctrl-C kills every child at once.
 
-``meshguard status`` lists the live services of each rig from their liveliness tokens.
+``meshguard status`` lists the live services of each rig from their liveliness tokens, with
+what each one's health query answers (:func:`status`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from common import keys
 from common.config import ConfigError
 from common.connect import EndpointError, open_client, parse_endpoint
 from common.credentials import client_config_for
+from common.messages import Health, MessageError, decode
 from services import procs
 from services.runtime import graceful_stop
 
@@ -246,13 +248,41 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
 
 def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
            stop: threading.Event | None = None) -> list[dict[str, Any]]:
-    """Live services (rig, service, pid) from their liveliness tokens, sorted, asked as the
-    viewer identity of ``credentials``. Raises :class:`~common.connect.RouterUnavailable`
-    when no router answers within ``timeout_s``."""
+    """Live services (rig, service, pid) from their liveliness tokens, sorted, each with its
+    ``health`` (the reply to its ``health/<service>`` query as a dict, counters as ints; None
+    when a live service did not answer within ``timeout_s``), asked as the viewer identity of
+    ``credentials``. Raises :class:`~common.connect.RouterUnavailable` when no router answers
+    within ``timeout_s``."""
     with open_client(lambda ms: client_config_for(credentials, "status", endpoint,
                                                   connect_timeout_ms=ms),
                      endpoint, timeout_s=timeout_s, stop=stop or threading.Event(),
                      log=log) as session:
-        return [dataclasses.asdict(a) for a in sorted(procs.alive(session, rig,
-                                                                  timeout_s=timeout_s))]
+        live = sorted(procs.alive(session, rig, timeout_s=timeout_s))
+        found = _health_replies(session, rig, timeout_s) if live else {}
+    return [{**dataclasses.asdict(a), "health": found.get((a.rig, a.service, a.pid))}
+            for a in live]
 
+
+def _health_replies(session: zenoh.Session, rig: str, timeout_s: float
+                    ) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """Every health reply of ``rig`` (or ``*``) by (rig, service, pid); a reply that does not
+    decode, or whose service is not its key's, is logged and left out."""
+    out: dict[tuple[str, str, int], dict[str, Any]] = {}
+    # every process answers on its service's key: two instances of one service share it
+    replies = session.get(keys.health(rig), timeout=timeout_s,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        key = str(reply.ok.key_expr)
+        try:
+            h = decode(reply.ok.payload.to_bytes(), Health, key=key)
+        except MessageError as exc:
+            log.warning("health reply on %s rejected: %s", key, exc)
+            continue
+        if key != keys.health(h.rig, h.service):
+            log.warning("health reply of %s on %s rejected: not its key", h.service, key)
+            continue
+        out[(h.rig, h.service, h.pid)] = {**dataclasses.asdict(h), "counters": {
+            name: int(value) for name, value in h.counters.items()}}
+    return out

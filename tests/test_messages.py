@@ -40,6 +40,7 @@ from common.messages import (
     AllocatorState,
     ControlCommand,
     ControllerState,
+    Health,
     InvalidValue,
     MalformedMessage,
     Message,
@@ -133,10 +134,18 @@ def _tfd_frame() -> TfdFrame:
                     order_max=64.0, image=image)  # type: ignore[arg-type]  # f4 per docstring
 
 
+def _health() -> Health:
+    return Health(rig=RIG, seq=2, t_ns=T_NS, service="allocator", pid=4321, uptime_s=12.5,
+                  counters={"published/actuator/drive": 120.0, "rejected/stale": 1.0,
+                            "gaps": 0.0},
+                  last_error="rejected (stale): seq 3", last_error_t_ns=T_NS - 10**9)
+
+
 VALID: dict[type[Message], Callable[[], Message]] = {
     SampleBlock: _sample_block, SensorInfo: _sensor_info, ActuatorDrive: _actuator_drive,
     ControlCommand: _control_command, ControllerState: _controller_state,
     AllocatorState: _allocator_state, Alert: _alert, Metrics: _metrics, TfdFrame: _tfd_frame,
+    Health: _health,
 }
 
 
