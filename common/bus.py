@@ -319,6 +319,36 @@ class HealthResponder(QueryInbox):
         self._thread.join(timeout=5.0)
 
 
+@dataclass
+class HealthSource:
+    """What a service's health is made of: its publishers (topic → publisher), inboxes,
+    counter hooks (called on the health thread: they must only read) and this process's
+    :class:`~common.health.LastError`. A :class:`Bus` keeps one; a service on a plain
+    session makes its own and serves it with :func:`serving_health`."""
+
+    rig: str
+    service: str
+    epoch: int = field(default_factory=new_epoch)
+    publishers: dict[str, NumberedPublisher] = field(default_factory=dict)
+    inboxes: list[Inbox] = field(default_factory=list)
+    hooks: list[Callable[[], Mapping[str, int]]] = field(default_factory=list)
+    uptime: health.Uptime = field(default_factory=health.Uptime)
+    last_error: health.LastError = field(default_factory=health.last_error_handler)
+
+    def health(self, seq: int = 0) -> Health:
+        """The health message now, as the ``seq``-th reply."""
+        inboxes = list(self.inboxes)
+        counts = health.counters({t: p.seq for t, p in list(self.publishers.items())},
+                                 [inbox.counts() for inbox in inboxes],
+                                 [hook() for hook in self.hooks])
+        last = health.latest(self.last_error.last, *(inbox.rejects.last for inbox in inboxes))
+        return Health(rig=self.rig, epoch=self.epoch, seq=seq, service=self.service,
+                      pid=os.getpid(), uptime_s=self.uptime.seconds(),
+                      counters={k: float(v) for k, v in counts.items()},
+                      last_error=None if last is None else last[1],
+                      last_error_t_ns=None if last is None else last[0])
+
+
 class SampleInbox(Inbox):
     """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
 
@@ -477,20 +507,17 @@ class _Wiring:
         self.service = service
         self.epoch = new_epoch()
         self.wakeup = Wakeup()
-        self.uptime = health.Uptime()
-        self.publishers: dict[str, NumberedPublisher] = {}
-        self.inboxes: list[Inbox] = []
-        self._counter_hooks: list[Callable[[], Mapping[str, int]]] = []
-        self._last_error = health.last_error_handler()
+        self.health_source = HealthSource(self.rig, service, self.epoch)
         self._health: HealthResponder | None = None
 
     def _attach(self, inbox: Inbox | QueryInbox) -> None:
         inbox.wakeup = self.wakeup
         if isinstance(inbox, Inbox):
-            self.inboxes.append(inbox)
+            self.health_source.inboxes.append(inbox)
 
     def _numbered(self, topic: str, sink: Sink) -> NumberedPublisher:
-        pub = self.publishers[topic] = NumberedPublisher(sink, self.rig, self.epoch)
+        pub = NumberedPublisher(sink, self.rig, self.epoch)
+        self.health_source.publishers[topic] = pub
         return pub
 
     def _health_responder(self) -> HealthResponder:
@@ -503,19 +530,10 @@ class _Wiring:
             self._health = None
 
     def add_counters(self, hook: Callable[[], Mapping[str, int]]) -> None:
-        self._counter_hooks.append(hook)
+        self.health_source.hooks.append(hook)
 
     def health(self, seq: int = 0) -> Health:
-        counts = health.counters({t: p.seq for t, p in list(self.publishers.items())},
-                                 [inbox.counts() for inbox in list(self.inboxes)],
-                                 [hook() for hook in self._counter_hooks])
-        last = health.latest(self._last_error.last,
-                             *(inbox.rejects.last for inbox in list(self.inboxes)))
-        return Health(rig=self.rig, epoch=self.epoch, seq=seq, service=self.service,
-                      pid=os.getpid(), uptime_s=self.uptime.seconds(),
-                      counters={k: float(v) for k, v in counts.items()},
-                      last_error=None if last is None else last[1],
-                      last_error_t_ns=None if last is None else last[0])
+        return self.health_source.health(seq)
 
     def wait(self, stop: threading.Event, timeout: float) -> bool:
         return self.wakeup.wait(stop, timeout)
@@ -618,6 +636,21 @@ def reply_on(query: Query, key: str, payload: bytes) -> bool:
         except zenoh.ZError:
             continue
     return False
+
+
+@contextlib.contextmanager
+def serving_health(session: zenoh.Session, source: HealthSource) -> Iterator[HealthResponder]:
+    """Answer ``meshguard/<rig>/health/<service>`` from ``source`` on ``session`` (a service
+    that holds a plain session, not a :class:`ZenohBus`) until the block ends; declare the
+    liveliness token inside it."""
+    responder = HealthResponder(keys.health(source.rig, source.service), source.health)
+    queryable = session.declare_queryable(responder.key, responder.callback)
+    try:
+        yield responder
+    finally:
+        with contextlib.suppress(zenoh.ZError):
+            queryable.undeclare()
+        responder.close()
 
 
 def open_session(endpoint: str, service: str, credentials: Path, *, stop: threading.Event

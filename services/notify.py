@@ -29,7 +29,7 @@ import zenoh
 
 from common import config as config_mod
 from common import delivery, keys
-from common.bus import Inbox
+from common.bus import HealthSource, Inbox, serving_health
 from common.config import ConfigError
 from common.credentials import open_session_as
 from common.delivery import Mark
@@ -112,23 +112,28 @@ class Notifier:
         with open_session_as("notify", endpoint, credentials, stop=stop, log=log) as session:
             session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
             session.liveliness().declare_subscriber(keys.alive(rig, "monitor"), on_token)
-            token = session.liveliness().declare_token(
-                keys.alive(home_rig if rig == "*" else rig, "notify", os.getpid()))
-            log.info("notify: %s alerts of rig %s to %s (state %s)", self.severity, rig,
-                     self.url, self.state)
-            self.catch_up(session, rig, stop)
-            while not stop.is_set():
-                try:
-                    key = monitors.get_nowait()
-                except queue.Empty:
-                    pass
-                else:
-                    self.catch_up(session, keys.parse_alive(key)[0], stop)
-                item = inbox.get(timeout=0.1)
-                alert = None if item is None else inbox.decode(item, Alert)
-                if alert is not None:
-                    self.deal(alert, stop)
-            token.undeclare()
+            own_rig = home_rig if rig == "*" else rig
+            source = HealthSource(own_rig, "notify", inboxes=[inbox],
+                                  hooks=[lambda: {"delivered": self.delivered,
+                                                  "refused": self.failed}])
+            with serving_health(session, source):
+                token = session.liveliness().declare_token(
+                    keys.alive(own_rig, "notify", os.getpid()))
+                log.info("notify: %s alerts of rig %s to %s (state %s)", self.severity, rig,
+                         self.url, self.state)
+                self.catch_up(session, rig, stop)
+                while not stop.is_set():
+                    try:
+                        key = monitors.get_nowait()
+                    except queue.Empty:
+                        pass
+                    else:
+                        self.catch_up(session, keys.parse_alive(key)[0], stop)
+                    item = inbox.get(timeout=0.1)
+                    alert = None if item is None else inbox.decode(item, Alert)
+                    if alert is not None:
+                        self.deal(alert, stop)
+                token.undeclare()
         log.info("notify stopped: %d delivered, %d refused by the webhook", self.delivered,
                  self.failed)
         return 0

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable
 import zenoh
 
 from common import keys
-from common.bus import Inbox, Received
+from common.bus import HealthSource, Inbox, Received
 from common.messages import (
     ActuatorDrive,
     Alert,
@@ -99,6 +99,17 @@ class RigFeed:
                          consolidation=zenoh.ConsolidationMode.NONE)
 
     # -- the consumer's thread --------------------------------------------------------------
+    @property
+    def inboxes(self) -> tuple[Inbox, Inbox, Inbox]:
+        """The alert, reply and stream inboxes (their rejects and gaps: the health's)."""
+        return self.alerts, self.replies, self.stream
+
+    def health_source(self, rig: str, service: str) -> HealthSource:
+        """The health of a service that reads through this feed (``dropped``: messages
+        discarded by the time budget)."""
+        return HealthSource(rig, service, inboxes=list(self.inboxes),
+                            hooks=[lambda: {"dropped": self.dropped}])
+
     @property
     def overflow(self) -> int:
         return self.alerts.overflow + self.replies.overflow + self.stream.overflow

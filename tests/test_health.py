@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from common import health, keys
-from common.bus import Inbox, Received, SampleInbox
+from common.bus import HealthSource, Inbox, Received, SampleInbox, serving_health
 from common.messages import (
     ActuatorDrive,
     ControlCommand,
@@ -169,3 +169,17 @@ def test_cli_status_prints_the_table_and_json(router: str, spawn: Spawn,
     (found,) = [r for r in json.loads(out) if r["service"] == "allocator"]
     assert found["health"]["service"] == "allocator"
     assert found["health"]["counters"]["published/actuator/drive"] == 0
+
+
+def test_a_service_on_a_plain_session_serves_its_health(session_as: SessionAs) -> None:
+    """The read-only services (dashboard, exporter, notify) hold a session, not a bus: they
+    serve a :class:`HealthSource` of their inboxes with ``serving_health``; the viewer
+    identity may answer on their keys (deploy/router.json5)."""
+    inbox = Inbox("notify")
+    inbox.decode(Received(keys.topic(RIG, keys.MONITOR_ALERTS), b"\x00"), ControlCommand)
+    source = HealthSource(RIG, "notify", inboxes=[inbox], hooks=[lambda: {"delivered": 2}])
+    with serving_health(session_as("viewer"), source):
+        replies = list(session_as("viewer").get(keys.health(RIG, "notify"), timeout=5.0))
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    h = decode(replies[0].ok.payload.to_bytes(), Health, key=str(replies[0].ok.key_expr))
+    assert h.counters["rejected/malformed"] == 1 and h.counters["delivered"] == 2

@@ -61,6 +61,7 @@ class DaqBridge:
         self.drives_received = 0
         bus.subscribe(keys.ACTUATOR_DRIVE, self.drives)
         bus.queryable(keys.SENSOR_INFO, self.queries)
+        bus.add_counters(lambda: {"drives": self.drives_received, "stalls": self.pacer.stalls})
         bus.declare_alive()
 
     def _answer_queries(self) -> None:

@@ -25,6 +25,7 @@ from bokeh.server.server import Server
 from tornado.ioloop import IOLoop, PeriodicCallback
 
 from common import keys
+from common.bus import serving_health
 from common.config import Config
 from common.credentials import open_session_as
 from common.rig_view import RigView
@@ -123,13 +124,14 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
         except OSError as exc:
             log.error("cannot serve on %s:%d: %s", address, port, exc)
             return 1
-        token = session.liveliness().declare_token(
-            keys.alive(cfg.rig, "dashboard", os.getpid()))
-        log.info("dashboard serving http://%s:%d/ for every rig on %s", address, port,
-                 cfg.bus.router_endpoint)
-        stop.wait()
-        web.stop()
-        hub.feed.close()
-        token.undeclare()
+        with serving_health(session, hub.feed.health_source(cfg.rig, "dashboard")):
+            token = session.liveliness().declare_token(
+                keys.alive(cfg.rig, "dashboard", os.getpid()))
+            log.info("dashboard serving http://%s:%d/ for every rig on %s", address, port,
+                     cfg.bus.router_endpoint)
+            stop.wait()
+            web.stop()
+            hub.feed.close()
+            token.undeclare()
     return 0
 

@@ -39,6 +39,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector, CollectorRegistry
 
 from common import keys
+from common.bus import serving_health
 from common.config import Config
 from common.credentials import open_session_as
 from common.rig_view import RigView, amplitude_db, controller_orders
@@ -147,17 +148,18 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
             log.error("cannot serve on %s:%d: %s", address, port, exc)
             feed.close()
             return 1
-        token = session.liveliness().declare_token(keys.alive(cfg.rig, "exporter",
-                                                              os.getpid()))
-        log.info("exporter serving http://%s:%d/metrics for every rig on %s", address, port,
-                 cfg.bus.router_endpoint)
-        try:
-            while not stop.wait(PUMP_S):
-                with lock:
-                    feed.pump(PUMP_BUDGET_S)
-        finally:
-            server.shutdown()
-            thread.join(timeout=5)
-            token.undeclare()
-            feed.close()
+        with serving_health(session, feed.health_source(cfg.rig, "exporter")):
+            token = session.liveliness().declare_token(keys.alive(cfg.rig, "exporter",
+                                                                  os.getpid()))
+            log.info("exporter serving http://%s:%d/metrics for every rig on %s", address,
+                     port, cfg.bus.router_endpoint)
+            try:
+                while not stop.wait(PUMP_S):
+                    with lock:
+                        feed.pump(PUMP_BUDGET_S)
+            finally:
+                server.shutdown()
+                thread.join(timeout=5)
+                token.undeclare()
+                feed.close()
     return 0

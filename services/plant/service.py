@@ -53,9 +53,13 @@ class PlantNode:
         self.info_seq = 0
         bus.subscribe(keys.ACTUATOR_DRIVE, self.drives)
         bus.queryable(keys.SENSOR_INFO, self.queries)
-        bus.declare_alive()
         self.lockstep_timeouts = 0
         self.stalls = 0
+        bus.add_counters(lambda: {"drives": self.schedule.received,
+                                  "late_drives": self.schedule.late,
+                                  "lockstep_timeouts": self.lockstep_timeouts,
+                                  "stalls": self.stalls})
+        bus.declare_alive()
 
     def _answer_queries(self) -> None:
         g, p = self.cfg.gear, self.cfg.plant
@@ -132,10 +136,10 @@ class PlantNode:
             lag = pacer.stalls
             wait = pacer.delay((self.plant.next_index - first_index) / fs, time.monotonic())
             if pacer.stalls > lag:
+                self.stalls = pacer.stalls
                 log.warning("plant stalled (> 1 revolution); pacing resumes from now")
             if wait > 0:
                 stop.wait(wait)
-        self.stalls = pacer.stalls
         log.info("plant stopped at rev %d: %d drives, %d late, %d rejected, %d lockstep "
                  "timeouts, %d stalls", self.plant.rev, self.schedule.received,
                  self.schedule.late, self.drives.rejects.total, self.lockstep_timeouts,
