@@ -261,8 +261,8 @@ def test_hostile_messages_are_counted_and_move_nothing(system: System) -> None:
         expected: Counter[str] = Counter()
         start = time.perf_counter()
         while corpus:
-            for (identity, topic), payloads in list(corpus.items()):
-                chunk = list(itertools.islice(payloads, BATCH))
+            for (identity, topic), stream in list(corpus.items()):
+                chunk = list(itertools.islice(stream, BATCH))
                 if not chunk:
                     del corpus[identity, topic]
                 for payload in chunk:
