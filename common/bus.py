@@ -304,8 +304,8 @@ class HealthResponder(QueryInbox):
     def _answer(self, query: Query) -> None:
         try:
             payload = self._build(self._seq).encode()
-        except (TypeError, ValueError) as exc:  # a counter hook gave something unsendable
-            log.error("health of %s: cannot answer: %s", self.key, exc)
+        except Exception as exc:  # a counter hook failed or gave something unsendable
+            log.error("health of %s: cannot answer: %s: %s", self.key, type(exc).__name__, exc)
             query.reply_err(str(exc).encode())
             return
         self._seq += 1

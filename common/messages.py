@@ -680,34 +680,6 @@ class Metrics(Message):
         _finite_values("values", self.values)
 
 
-@dataclass(frozen=True, kw_only=True)
-class TfdFrame(Message):
-    """``monitor/tfd``: a decimated time-frequency image of revolution ``rev``.
-
-    ``image`` (n_orders, n_angles), 1 ≤ n_orders, n_angles ≤ 4096, dB re the frame's maximum
-    (≤ 0), rows at shaft orders ``order_max·i/(n_orders)``, columns at shaft angles
-    ``360·j/n_angles`` degrees from the revolution's start. It is sent as float32 whatever its
-    dtype here (so its values must fit a float32) and decoded as float64.
-    """
-
-    TYPE: ClassVar[str] = "tfd_frame"
-    rev: int
-    kernel: Kernel
-    signal: Signal
-    order_max: float
-    image: FloatArray = field(metadata={"wire_dtype": "<f4"})
-
-    def check(self) -> None:
-        super().check()
-        _rev("rev", self.rev)
-        _range("order_max", self.order_max, 1e-6, 1e6)
-        _array_shape("image", self.image, 2)
-        if not all(1 <= n <= 4096 for n in self.image.shape):
-            raise InvalidValue(f"image shape {self.image.shape}, expected (1…4096, 1…4096)")
-        if np.max(np.abs(self.image)) > np.finfo(np.float32).max:
-            raise InvalidValue("image exceeds the float32 range it is sent in")
-
-
 MAX_HEALTH_COUNTERS = 128
 _COUNTER_NAME = re.compile(r"[a-z0-9_./-]{1,64}")
 
@@ -751,6 +723,34 @@ class Health(Message):
             raise InvalidValue(f"last_error of {len(self.last_error)} characters, at most 512")
         if self.last_error_t_ns is not None:
             _int_range("last_error_t_ns", self.last_error_t_ns, 0, MAX_INT64)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TfdFrame(Message):
+    """``monitor/tfd``: a decimated time-frequency image of revolution ``rev``.
+
+    ``image`` (n_orders, n_angles), 1 ≤ n_orders, n_angles ≤ 4096, dB re the frame's maximum
+    (≤ 0), rows at shaft orders ``order_max·i/(n_orders)``, columns at shaft angles
+    ``360·j/n_angles`` degrees from the revolution's start. It is sent as float32 whatever its
+    dtype here (so its values must fit a float32) and decoded as float64.
+    """
+
+    TYPE: ClassVar[str] = "tfd_frame"
+    rev: int
+    kernel: Kernel
+    signal: Signal
+    order_max: float
+    image: FloatArray = field(metadata={"wire_dtype": "<f4"})
+
+    def check(self) -> None:
+        super().check()
+        _rev("rev", self.rev)
+        _range("order_max", self.order_max, 1e-6, 1e6)
+        _array_shape("image", self.image, 2)
+        if not all(1 <= n <= 4096 for n in self.image.shape):
+            raise InvalidValue(f"image shape {self.image.shape}, expected (1…4096, 1…4096)")
+        if np.max(np.abs(self.image)) > np.finfo(np.float32).max:
+            raise InvalidValue("image exceeds the float32 range it is sent in")
 
 
 def tangential_channels(count: int = 3) -> dict[str, Any]:

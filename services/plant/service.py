@@ -53,13 +53,9 @@ class PlantNode:
         self.info_seq = 0
         bus.subscribe(keys.ACTUATOR_DRIVE, self.drives)
         bus.queryable(keys.SENSOR_INFO, self.queries)
+        bus.declare_alive()
         self.lockstep_timeouts = 0
         self.stalls = 0
-        bus.add_counters(lambda: {"drives": self.schedule.received,
-                                  "late_drives": self.schedule.late,
-                                  "lockstep_timeouts": self.lockstep_timeouts,
-                                  "stalls": self.stalls})
-        bus.declare_alive()
 
     def _answer_queries(self) -> None:
         g, p = self.cfg.gear, self.cfg.plant
@@ -91,6 +87,11 @@ class PlantNode:
                 continue
             if self.schedule.offer(drive.rev, drive.forces, next_boundary):
                 log.debug("late drive for rev %d applies from %d", drive.rev, next_boundary)
+
+    def counters(self) -> dict[str, int]:
+        """The plant's own health counters (read on the health thread)."""
+        return {"drives": self.schedule.received, "late_drives": self.schedule.late,
+                "lockstep_timeouts": self.lockstep_timeouts, "stalls": self.stalls}
 
     def _wait_for_drive(self, rev: int, stop: threading.Event) -> None:
         first = self.schedule.received == 0
@@ -153,6 +154,7 @@ def run(cfg: Config, opts: PlantOptions, stop: threading.Event, credentials: Pat
     with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "plant", credentials,
                   stop=stop) as bus:
         node = PlantNode(cfg, bus, opts)
+        bus.add_counters(node.counters)
         log.info("plant up: rig %s, scenario %s, %g Hz, %d samples/rev, blocks of %d",
                  cfg.rig, cfg.plant.scenario, cfg.gear.fs_hz, node.spr,
                  cfg.plant.block_samples)
