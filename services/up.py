@@ -42,11 +42,10 @@ from typing import Any
 import zenoh
 
 from common import credentials as credentials_mod
-from common import keys
+from common import keys, messages
 from common.config import ConfigError
 from common.connect import EndpointError, open_client, parse_endpoint
 from common.credentials import client_config_for
-from common.messages import Health, MessageError, decode
 from services import procs
 from services.runtime import graceful_stop
 
@@ -276,8 +275,8 @@ def _health_replies(session: zenoh.Session, rig: str, timeout_s: float
             continue
         key = str(reply.ok.key_expr)
         try:
-            h = decode(reply.ok.payload.to_bytes(), Health, key=key)
-        except MessageError as exc:
+            h = messages.decode(reply.ok.payload.to_bytes(), messages.Health, key=key)
+        except messages.MessageError as exc:
             log.warning("health reply on %s rejected: %s", key, exc)
             continue
         if key != keys.health(h.rig, h.service):
