@@ -89,6 +89,7 @@ class Observer:
 
     drives: list[ActuatorDrive] = field(default_factory=list)  # every valid one
     alerts: list[bytes] = field(default_factory=list)
+    tokens: set[str] = field(default_factory=set)  # live now
     tokens_lost: list[str] = field(default_factory=list)
 
     def on_drive(self, sample: zenoh.Sample) -> None:
@@ -99,8 +100,16 @@ class Observer:
         self.alerts.append(sample.payload.to_bytes())
 
     def on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
         if sample.kind == zenoh.SampleKind.DELETE:
-            self.tokens_lost.append(str(sample.key_expr))
+            self.tokens.discard(key)
+            self.tokens_lost.append(key)
+        else:
+            self.tokens.add(key)
+
+    def pids(self) -> set[tuple[str, int]]:
+        """(service, pid) of every live token."""
+        return {keys.parse_alive(key)[1:] for key in list(self.tokens)}
 
 
 @dataclass
@@ -118,9 +127,6 @@ class System:
         assert len(replies) == 1, f"{service}: {len(replies)} health replies"
         return decode(replies[0].payload.to_bytes(), Health, key=str(replies[0].key_expr))
 
-    def pids(self) -> set[tuple[str, int]]:
-        return {(a.service, a.pid) for a in procs.alive(self.viewer, RIG, timeout_s=2.0)}
-
 
 @pytest.fixture(scope="module")
 def system(creds: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[System]:
@@ -137,7 +143,8 @@ def system(creds: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Sy
         observer = Observer()
         viewer.declare_subscriber(keys.topic(RIG, keys.ACTUATOR_DRIVE), observer.on_drive)
         viewer.declare_subscriber(keys.topic(RIG, keys.MONITOR_ALERTS), observer.on_alert)
-        viewer.liveliness().declare_subscriber(keys.alive(RIG, "*"), observer.on_token)
+        viewer.liveliness().declare_subscriber(keys.alive(RIG, "*"), observer.on_token,
+                                               history=True)
         try:
             for name in SERVICES:  # the plant last, once the others listen
                 with open(tmp / f"{name}.log", "wb") as log:
@@ -221,18 +228,10 @@ def _wait_counted(system: System, base: dict[str, int], expected: Counter[str]) 
 
 
 @pytest.mark.timeout(900)
-def _until_pids(system: System, pids: set[tuple[str, int]]) -> None:
-    deadline = time.monotonic() + 10.0
-    while (found := system.pids()) != pids:
-        if time.monotonic() > deadline:
-            raise AssertionError(f"live services {found}, before the fuzz {pids}")
-        time.sleep(0.1)  # a poll interval: the condition decides
-
-
 def test_hostile_messages_are_counted_and_move_nothing(system: System) -> None:
     before = {s: system.health(s) for s in SERVICES}
-    pids = system.pids()
-    assert {s for s, _ in pids} == set(SERVICES), pids
+    pids = system.observer.pids()
+    assert pids == {(s, h.pid) for s, h in before.items()}, pids
     base = {s: counted(h) for s, h in before.items()}
     drives_before = len(system.observer.drives)
     rev = max(d.rev for d in system.observer.drives)
@@ -284,7 +283,7 @@ def test_hostile_messages_are_counted_and_move_nothing(system: System) -> None:
             before[service].counters.get("stream_restarts", 0), service
     assert not system.observer.tokens_lost  # no token undeclared or lost: no restart
     assert all(p.poll() is None for p in system.procs.values())
-    _until_pids(system, pids)  # a liveliness get can come back incomplete under load
+    assert system.observer.pids() == pids
     drives = system.observer.drives[drives_before:]
     assert len(drives) > 10, "the closed loop stopped"
     assert all(np.abs(d.forces).max() == 0.0 for d in system.observer.drives)
