@@ -300,6 +300,8 @@ class HealthResponder(QueryInbox):
                 with query:
                     if not self._stop.is_set():
                         self._answer(query)
+        for query in self.drain():
+            query.drop()
 
     def _answer(self, query: Query) -> None:
         try:
@@ -387,7 +389,7 @@ class SampleInbox(Inbox):
 
     def counts(self) -> health.InboxCounts:
         return replace(super().counts(), stream_restarts=self.restarts,
-                                   incomplete_revs=self.assembler.dropped)
+                       incomplete_revs=self.assembler.dropped)
 
     @property
     def lost(self) -> int:
