@@ -91,6 +91,11 @@ class PlantNode:
             if self.schedule.offer(drive.rev, drive.forces, next_boundary):
                 log.debug("late drive for rev %d applies from %d", drive.rev, next_boundary)
 
+    def counters(self) -> dict[str, int]:
+        """The plant's own health counters (read on the health thread)."""
+        return {"drives": self.schedule.received, "late_drives": self.schedule.late,
+                "lockstep_timeouts": self.lockstep_timeouts, "stalls": self.stalls}
+
     def _wait_for_drive(self, rev: int, stop: threading.Event) -> None:
         first = self.schedule.received == 0
         timeout = (self.cfg.plant.lockstep_start_timeout_s if first
@@ -135,10 +140,10 @@ class PlantNode:
             lag = pacer.stalls
             wait = pacer.delay((self.plant.next_index - first_index) / fs, time.monotonic())
             if pacer.stalls > lag:
+                self.stalls = pacer.stalls
                 log.warning("plant stalled (> 1 revolution); pacing resumes from now")
             if wait > 0:
                 stop.wait(wait)
-        self.stalls = pacer.stalls
         log.info("plant stopped at rev %d: %d drives, %d late, %d rejected, %d lockstep "
                  "timeouts, %d stalls", self.plant.rev, self.schedule.received,
                  self.schedule.late, self.drives.rejects.total, self.lockstep_timeouts,
@@ -152,6 +157,7 @@ def run(cfg: Config, opts: PlantOptions, stop: threading.Event, credentials: Pat
     with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "plant", credentials,
                   stop=stop) as bus:
         node = PlantNode(cfg, bus, opts)
+        bus.add_counters(node.counters)
         log.info("plant up: rig %s, scenario %s, %g Hz, %d samples/rev, blocks of %d",
                  cfg.rig, cfg.plant.scenario, cfg.gear.fs_hz, node.spr,
                  cfg.plant.block_samples)
