@@ -975,7 +975,7 @@ def test_seq_tracker_remembers_a_bounded_number_of_epochs() -> None:
 @FAST
 @given(first=st.integers(0, 2**40), steps=st.lists(st.integers(1, 50), max_size=30),
        forged=st.lists(st.tuples(st.integers(1, 2**63 - 1), st.integers(0, 2**63 - 1)),
-                       max_size=3))
+                       max_size=3, unique_by=lambda m: m[0]))
 def test_seq_tracker_gaps_are_the_missing_numbers_whatever_others_send(
         first: int, steps: list[int], forged: list[tuple[int, int]]) -> None:
     t = SeqTracker()
@@ -984,7 +984,9 @@ def test_seq_tracker_gaps_are_the_missing_numbers_whatever_others_send(
         seqs.append(seqs[-1] + step)
     for i, s in enumerate(seqs):
         if i < len(forged) and forged[i][0] != A:
-            t.accept("k", *forged[i])  # interleaved messages of other epochs
+            # interleaved messages of other epochs, one each: a stream of one has no gaps
+            # (two of one epoch could: those are that stream's gaps, counted too)
+            t.accept("k", *forged[i])
         assert t.accept("k", A, s)
     assert t.gaps == seqs[-1] - first - (len(seqs) - 1)
 

@@ -93,8 +93,11 @@ class ControllerNode:
         self.state_pub = bus.publisher(keys.CONTROL_STATE, control=True)
         bus.subscribe(keys.SENSOR_ACCEL, self.inbox)
         bus.subscribe(keys.CONTROL_STATE, self.allocator)
-        bus.declare_alive()
         self.late = 0
+        bus.add_counters(lambda: {"late_commands": self.late, "blind_revolutions": self.blind,
+                                  "watchdog_restarts": self.control.restarts,
+                                  "probe_retries": self.control.probe_retries})
+        bus.declare_alive()
 
     def on_allocator(self, s: AllocatorState) -> None:
         """The allocator's watchdog state (``ControlModePolicy.on_watchdog``)."""
