@@ -20,6 +20,7 @@ from typing import Any
 
 from .stiffness import SCENARIOS
 
+MIN_LEARNING_TSAS = 20  # TSAs an indicator baseline is learned from, at least
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
 
 
@@ -153,7 +154,34 @@ class MonitorConfig:
                                        "fault is raised, whatever the baseline")
     data_dir: str = field(default="var/meshguard", metadata={"doc": "alert store directory"})
     baseline_file: str = field(default="", metadata={
-        "doc": "healthy baseline (JSON): loaded if it exists, written once learned"})
+        "doc": "healthy baseline (JSON, format meshguard.indicator_baseline): used if it "
+               "exists, else learned in this run and written there; never the store's"})
+    channels: tuple[str, ...] = field(default=(), metadata={
+        "doc": "signals to analyse: channel names of sensor_info and/or 'fused' (the "
+               "three-sensor torsional signal); empty: fused if the stream has the three "
+               "tangential sensors, else every channel"})
+    tsa_revs: int = _num(10, 1, 1000, "revolutions in the time-synchronous average of the "
+                         "condition indicators (K)")
+    indicator_learn_revs: int = _num(0, 0, 100000, "revolutions the indicator baseline is "
+                                     "learned from when none is given (0: the minimum, "
+                                     "tsa_revs + 19)")
+    indicator_floor_rms: float = _num(1e-3, 0.0, 1e6, "TSA rms (the signal's unit) below "
+                                      "which a signal's indicators are not judged (a "
+                                      "signal at round-off has no shape)")
+    excursion_scale_units: float = _num(6.0, 1e-3, 1e6, "an indicator is out beyond this "
+                                        "many baseline scales (1.4826·MAD) from its median")
+    excursion_min_ratio: float = _num(1.5, 1.0, 1e6, "... and beyond this ratio to (or its "
+                                      "inverse below) the median")
+    excursion_raise_revs: int = _num(12, 1, 100000, "consecutive revolutions out before an "
+                                     "indicator_excursion (should exceed tsa_revs)")
+    excursion_clear_revs: int = _num(12, 1, 100000, "consecutive revolutions back before it "
+                                     "clears")
+    excursion_clear_scale_units: float = _num(3.0, 0.0, 1e6, "back: within this many scales")
+
+    @property
+    def learn_revs(self) -> int:
+        """Revolutions an online indicator baseline is learned from (at least 20 TSAs)."""
+        return self.indicator_learn_revs or self.tsa_revs + MIN_LEARNING_TSAS - 1
 
 
 @dataclass(frozen=True)
@@ -201,6 +229,7 @@ class Config:
         if len(set(self.plant.sensors)) != len(self.plant.sensors):
             raise ConfigError(f"plant.sensors = {list(self.plant.sensors)}: a sensor is "
                               f"listed twice")
+        _check_monitor(self.monitor)
         nyquist = self.gear.samples_per_rev // 2
         for order in self.controller.orders:
             if order >= nyquist:
@@ -208,6 +237,22 @@ class Config:
                     f"controller.orders contains {order}: must be below the Nyquist order "
                     f"{nyquist} (samples_per_rev / 2)"
                 )
+
+
+def _check_monitor(mon: MonitorConfig) -> None:
+    if mon.indicator_learn_revs and mon.learn_revs < mon.tsa_revs + MIN_LEARNING_TSAS - 1:
+        raise ConfigError(
+            f"monitor.indicator_learn_revs = {mon.indicator_learn_revs}: at least tsa_revs + "
+            f"{MIN_LEARNING_TSAS - 1} = {mon.tsa_revs + MIN_LEARNING_TSAS - 1} "
+            f"({MIN_LEARNING_TSAS} TSAs), or "
+            "0 for that minimum")
+    if mon.excursion_clear_scale_units > mon.excursion_scale_units:
+        raise ConfigError(
+            f"monitor.excursion_clear_scale_units = {mon.excursion_clear_scale_units}: must "
+            f"not exceed excursion_scale_units = {mon.excursion_scale_units}")
+    if len(set(mon.channels)) != len(mon.channels) or not all(mon.channels):
+        raise ConfigError(f"monitor.channels = {list(mon.channels)!r}: distinct, non-empty "
+                          "names")
 
 
 def _validate_section(name: str, section: Any) -> None:
@@ -234,6 +279,10 @@ _TYPES: dict[str, type | tuple[type, ...]] = {
 
 
 def _check_type(key: str, value: Any, annotation: Any) -> None:
+    if annotation == "tuple[str, ...]":
+        if not isinstance(value, tuple) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{key} = {value!r}: must be a list of strings")
+        return
     if isinstance(annotation, str) and annotation.startswith("tuple"):
         if not isinstance(value, tuple) or not value or not all(
             isinstance(v, int) and not isinstance(v, bool) for v in value
@@ -314,6 +363,7 @@ def override(cfg: Config, **sections: Any) -> Config:
 
 
 __all__ = [
+    "MIN_LEARNING_TSAS",
     "SCENARIOS",
     "AllocatorConfig",
     "BusConfig",

@@ -12,6 +12,11 @@ each one is compared with what the healthy gear gave:
   healthy runs -- is stored too, and every later NA4/NB4 is normalised by it (frozen, the
   NA4* variant of Decker & Lewicki), so a monitor started on a faulty gear compares against
   the healthy one. Learning values are computed with that same final reference.
+* **Baseline file** (:meth:`Baseline.to_json`): JSON, format ``meshguard.indicator_baseline``
+  version 1. It may also carry the tooth-fault detector's residual baseline
+  (:class:`common.fault_detection.Baseline`) in an optional ``tooth_fault`` section, with the
+  signal it was learned on; a file without it (as ``meshguard baseline learn`` writes) is
+  read as before. A tooth-fault-only file of an earlier MeshGuard is refused with one line.
 * **Judgement** (:class:`ExcursionJudge`, state in / state out like
   :class:`common.harmonic_control.HarmonicController`): a value is *out* when it is more than
   ``scale_units`` scales from the median **and** more than ``min_ratio`` times (or less than
@@ -64,13 +69,15 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import fault_detection as fd
+from .config import MIN_LEARNING_TSAS
 from .gear_metrics import IndicatorState, VarianceHistory, condition_indicators
 
 __all__ = [
@@ -82,6 +89,7 @@ __all__ = [
     "ExcursionJudge",
     "ExcursionPolicy",
     "IndicatorBaseline",
+    "ToothFaultSection",
     "learn_baseline",
     "window_indicators",
 ]
@@ -92,7 +100,6 @@ VERSION = 1
 INDICATORS = ("rms", "kurtosis", "crest_factor", "fm0", "fm4", "m6a", "m8a", "energy_ratio",
               "na4", "nb4", "sideband_level_factor")
 MAD_TO_SIGMA = 1.4826
-MIN_LEARNING_TSAS = 20
 ChannelIndicators = dict[str, dict[str, float]]
 EventType = Literal["indicator_excursion", "indicator_excursion_cleared"]
 
@@ -124,6 +131,9 @@ class Baseline:
         Only the indicators defined (finite) on every learning TSA.
     reference : dict[channel, IndicatorState]
         NA4/NB4 variance history of the learning TSAs.
+    tooth_fault : ToothFaultSection, optional
+        The tooth-fault detector's residual baseline (the monitor's, learned on its primary
+        signal), when the file carries one: the optional ``tooth_fault`` section.
     """
 
     teeth: int
@@ -132,13 +142,17 @@ class Baseline:
     learned_revs: int
     indicators: dict[str, dict[str, IndicatorBaseline]]
     reference: dict[str, IndicatorState]
+    tooth_fault: ToothFaultSection | None = None
 
     @property
     def channels(self) -> tuple[str, ...]:
         return tuple(self.indicators)
 
     def to_json(self) -> str:
-        """The baseline file (JSON, format ``meshguard.indicator_baseline`` version 1)."""
+        """The baseline file (JSON, format ``meshguard.indicator_baseline`` version 1; the
+        ``tooth_fault`` section only when there is one)."""
+        tooth = {} if self.tooth_fault is None else {"tooth_fault": {
+            "signal": self.tooth_fault.signal, **json.loads(self.tooth_fault.residual.to_json())}}
         return json.dumps({
             "format": FORMAT, "version": VERSION, "teeth": self.teeth,
             "samples_per_rev": self.samples_per_rev, "tsa_revs": self.tsa_revs,
@@ -151,6 +165,7 @@ class Baseline:
                                   (("na4", self.reference[channel].na4),
                                    ("nb4", self.reference[channel].nb4))},
                 } for channel in self.indicators},
+            **tooth,
         }, indent=1)
 
     @staticmethod
@@ -158,6 +173,11 @@ class Baseline:
         """Parse a baseline file; :class:`BaselineError` naming what is wrong."""
         try:
             data = json.loads(text)
+            if isinstance(data, dict) and "format" not in data and (
+                    {"median_m_per_s2", "residual_rms_m_per_s2"} & set(data)):
+                raise BaselineError("a tooth-fault-only baseline of an earlier MeshGuard (no "
+                                    "indicators): learn a new one (meshguard baseline learn, "
+                                    "or delete the file and let the monitor learn it)")
             if data.get("format") != FORMAT or data.get("version") != VERSION:
                 raise BaselineError(f"not a {FORMAT} version {VERSION} file (format="
                                     f"{data.get('format')!r}, version={data.get('version')!r})")
@@ -170,13 +190,36 @@ class Baseline:
                 ref = _mapping(body["reference"], channel)
                 reference[channel] = IndicatorState(_history(ref["na4"], channel),
                                                     _history(ref["nb4"], channel))
+            tooth = None if "tooth_fault" not in data else _tooth_fault(data["tooth_fault"])
         except BaselineError:
             raise
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise BaselineError(f"not a baseline file: {type(exc).__name__}: {exc}") from None
         if not indicators:
             raise BaselineError("the baseline file has no channels")
-        return Baseline(indicators=indicators, reference=reference, **counts)
+        return Baseline(indicators=indicators, reference=reference, tooth_fault=tooth,
+                        **counts)
+
+
+@dataclass(frozen=True)
+class ToothFaultSection:
+    """The tooth-fault residual baseline a baseline file may carry, and the signal it was
+    learned on (``fused`` or a channel name)."""
+
+    signal: str
+    residual: fd.Baseline
+
+
+def _tooth_fault(body: object) -> ToothFaultSection:
+    section = _mapping(body, "tooth_fault")
+    signal = section.get("signal")
+    if not isinstance(signal, str) or not signal:
+        raise BaselineError(f"tooth_fault.signal={signal!r} is not a signal name")
+    residual = fd.Baseline(
+        _finite(section["median_m_per_s2"], "tooth_fault.median_m_per_s2", 0.0),
+        _finite(section["scaled_mad_m_per_s2"], "tooth_fault.scaled_mad_m_per_s2", 0.0),
+        _count(section["revs"], "tooth_fault.revs", 1))
+    return ToothFaultSection(signal, residual)
 
 
 def _mapping(value: object, where: str) -> Mapping[str, Any]:
@@ -409,6 +452,12 @@ class ExcursionJudge:
     def active(self) -> tuple[tuple[str, str], ...]:
         """(channel, indicator) pairs whose excursion is raised."""
         return tuple(key for key, track in self.tracks.items() if track.active)
+
+    def restored(self, active: Iterable[tuple[str, str]]) -> ExcursionJudge:
+        """This judge with the excursions of the (channel, indicator) pairs ``active``
+        raised (restored from the alert store after a restart)."""
+        return replace(self, tracks={**self.tracks,
+                                     **{pair: _Track(active=True) for pair in active}})
 
     def update(self, indicators: Mapping[str, Mapping[str, float]], *, rev: int
                ) -> tuple[ExcursionJudge, list[ExcursionEvent]]:

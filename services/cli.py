@@ -20,6 +20,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -136,6 +137,10 @@ def _add_run(sub: Subparsers) -> None:
         _common(svc)
         if name == "controller":
             _control_options(svc)
+        if name == "monitor":
+            svc.add_argument("--fresh-baseline", action="store_true",
+                             help="ignore every stored baseline (the store's, an existing "
+                                  "monitor.baseline_file) and learn afresh in this run")
         svc.set_defaults(handler=RUN_SERVICE[name])
     for name, text, port in (
             ("dashboard", "the live web dashboard of every rig (read-only: subscribes, "
@@ -373,7 +378,8 @@ def run_controller(args: argparse.Namespace) -> int:
 def run_monitor(args: argparse.Namespace) -> int:
     from services.monitor.service import run as run_service
 
-    return _run_service("monitor", run_service, args)
+    return _run_service("monitor", functools.partial(
+        run_service, fresh_baseline=args.fresh_baseline), args)
 
 
 def _run_service(name: str, run_service: Callable[[Config, Any, Path], int],

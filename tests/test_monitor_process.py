@@ -111,19 +111,25 @@ def test_crack_alarm_within_two_revolutions_at_190_degrees(
     print(f"control {mode}, noise {noise} m/s²: fault peak-to-background in the whole signal "
           f"{pbr:.0f}; "
           f"alarm at rev {alarm.rev}, {alarm.angle_deg:.1f}° {alarm.angle_span_deg}")
-    assert not [a for a in rec.alerts if a.kind != "tooth_fault"]
+    # the crack also moves condition indicators off the baseline learned in this run: a true
+    # indicator_excursion, never before the onset; nothing else
+    assert all(a.rev >= ONSET for a in rec.alerts if a.kind == "indicator_excursion")
+    assert not [a for a in rec.alerts if a.kind not in ("tooth_fault", "indicator_excursion")]
 
 
 def test_baseline_file_lets_a_gear_cracked_from_the_start_be_caught(
         router: str, spawn: Spawn, tmp_path: Path, record: MonitorRecord,
         client: zenoh.Session) -> None:
-    """Learn the baseline on a healthy gear into a file; a monitor watching a gear that is
-    cracked from revolution 0 loads it and raises the alarm at once."""
+    """Learn the baseline on a healthy gear into a file (written once both the tooth-fault
+    residual, 10 revolutions, and the indicators, 29, are learned); a monitor watching a
+    gear that is cracked from revolution 0 loads it and raises the alarm at once."""
     baseline = tmp_path / "baseline.json"
     start(spawn, router, client, tmp_path / "healthy",
-          {"monitor": {"baseline_file": str(baseline)}}, revs=20)
-    record.wait(lambda r: 19 in r.metrics, 60)
-    assert json.loads(baseline.read_text())["revs"] == 10
+          {"monitor": {"baseline_file": str(baseline)}}, revs=32)
+    record.wait(lambda r: 31 in r.metrics, 60)
+    written = json.loads(baseline.read_text())
+    assert written["tooth_fault"]["revs"] == 10 and written["tooth_fault"]["signal"] == "fused"
+    assert list(written["channels"]) == ["fused"] and written["learned_revs"] == 29
     spawn.stop_all()
     record.metrics.clear()
     start(spawn, router, client, tmp_path / "cracked",

@@ -1,14 +1,28 @@
 """The condition monitor: sensor/accel + control/state → monitor/alerts, metrics, tfd.
 
-Per completed revolution it fuses the three sensors into the mesh acceleration, runs
-``common.monitoring.analyse_revolution`` (pseudo-WVD and SWT of the signal and of its
-residual, fault location), the gear condition indicators of ``common.gear_metrics`` over a
-short time-synchronous average, and the tooth-fault detector of ``common.fault_detection``
-against a baseline learned over the first healthy revolutions (kept in the alert store, so a
-restarted monitor does not relearn it from a faulty gear), or loaded from
-``monitor.baseline_file`` — learned on a healthy gear and kept for the one to watch. From
-``control/state`` it raises ``control_diverged``, ``actuator_saturation`` and ``watchdog``
-alerts; from the sample stream ``sensor_gap``.
+A sensor stream has 1–16 rows (``SampleInbox(channels=None)``). On each new stream (a new
+epoch of the sensor node) the monitor asks ``sensor/info`` (a bounded query, retried every
+``INFO_RETRY_S``) for the rows' names and mountings; until it knows them it skips the
+stream's revolutions and counts them (``layout_unknown_revs`` in its metrics). A stream of
+three rows that stays unanswered for ``ASSUME_AFTER_S`` is taken to be the report's three
+tangential sensors (the simulated plant's layout; a warning says so), because a three-row
+stream without a sensor node to describe it comes from a plant whose answer was lost, and
+fusing three housing channels at worst produces a signal no baseline knows. Any other row
+count waits for an answer. ``common.monitor_signals`` then picks the signals (the fused
+torsional signal and/or the channels of ``monitor.channels``) and the primary one.
+
+Per completed revolution: on the primary signal ``common.monitoring.analyse_revolution``
+(pseudo-WVD and SWT of the signal and of its residual, fault location) and the tooth-fault
+detector of ``common.tooth_fault_policy``; on every signal the condition indicators of
+``common.gear_metrics`` on the time-synchronous average of the last ``monitor.tsa_revs``
+revolutions, judged by ``common.indicator_baseline.ExcursionJudge`` against the indicator
+baseline (``indicator_excursion`` alerts, raised and cleared per signal and indicator). Which
+baselines are used and where they came from is decided by ``common.monitor_baseline``
+(``monitor.baseline_file``, ``--fresh-baseline``, the store's from an earlier run) and logged
+at start; a part that is not given is learned in this run (the tooth-fault residual over
+``monitor.baseline_revs`` revolutions, the indicators over ``monitor.indicator_learn_revs``)
+and kept in the alert store. From ``control/state`` it raises ``control_diverged``,
+``actuator_saturation`` and ``watchdog`` alerts; from the sample stream ``sensor_gap``.
 
 A revolution in which the applied command stepped (the controller converging, or chasing
 noise) rings the mesh at its natural frequency from 0°. The monitor knows the step from
@@ -27,24 +41,42 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import threading
+import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from common import fault_detection as fd
-from common import gear_metrics, keys, sensors
+from common import indicator_baseline as ib
+from common import keys
 from common.alert_flags import AlertFlags
 from common.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus, reply_on
 from common.config import Config, ConfigError
+from common.gear_metrics import IndicatorState
 from common.messages import (
     SEVERITY_RANK,
     Alert,
     AllocatorState,
     ControllerState,
+    MessageError,
     Metrics,
+    SensorInfo,
     TfdFrame,
+    decode,
+)
+from common.monitor_baseline import BaselineChoice, choose_baseline
+from common.monitor_signals import (
+    SEPARATOR,
+    FusionGeometry,
+    SignalPlan,
+    audible,
+    metric_values,
+    plan_signals,
+    signal_indicators,
 )
 from common.monitoring import (
     RevolutionAnalysis,
@@ -53,6 +85,7 @@ from common.monitoring import (
     image_db,
 )
 from common.revolution import Revolution
+from common.sensor_layout import FUSION_SENSORS, LayoutError, SensorLayout
 from common.tooth_fault_policy import (
     CommandHistory,
     ToothFaultPolicy,
@@ -62,9 +95,11 @@ from common.tooth_fault_policy import (
 from .store import AlertStore
 
 log = logging.getLogger("meshguard.monitor")
-TSA_REVS = 4  # revolutions averaged for the condition indicators
 IMAGE_ORDERS = 64  # rows of a published TFD image
 WAIT_S = 1.0  # longest wait for a block, a state or a query before looking again
+INFO_TIMEOUT_S = 0.5  # longest wait for a sensor/info answer (the loop waits meanwhile)
+INFO_RETRY_S = 1.0  # between two sensor/info queries of a stream not yet described
+ASSUME_AFTER_S = 5.0  # a three-row stream unanswered this long: the report's layout
 
 
 def analysis_options(cfg: Config) -> dict[str, Any]:
@@ -85,15 +120,52 @@ def tooth_fault_policy(cfg: Config) -> ToothFaultPolicy:
         natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz)
 
 
+def excursion_policy(cfg: Config) -> ib.ExcursionPolicy:
+    """The indicator-excursion policy of ``monitor.excursion_*``."""
+    m = cfg.monitor
+    return ib.ExcursionPolicy(
+        scale_units=m.excursion_scale_units, min_ratio=m.excursion_min_ratio,
+        raise_revs=m.excursion_raise_revs, clear_revs=m.excursion_clear_revs,
+        clear_scale_units=m.excursion_clear_scale_units)
+
+
+def load_choice(cfg: Config, store: AlertStore, *, fresh: bool) -> BaselineChoice:
+    """The baselines this monitor starts with (common.monitor_baseline); ConfigError (one
+    line) for an unreadable or malformed ``monitor.baseline_file``."""
+    mon, rig = cfg.monitor, cfg.rig
+    file = mon.baseline_file or None
+    text = None
+    if file is not None and Path(file).exists():
+        try:
+            text = Path(file).read_text()
+        except OSError as exc:
+            raise ConfigError(f"monitor.baseline_file = {file!r}: {exc.strerror}") from None
+    try:
+        stored = None if fresh or file is not None else store.load_indicator_baseline(rig)
+    except ib.BaselineError as exc:
+        log.warning("the indicator baseline in the store is not used: %s", exc)
+        stored = None
+    try:
+        return choose_baseline(
+            fresh=fresh, file=file, file_text=text, stored_indicators=stored,
+            stored_tooth=None if fresh or file is not None else store.load_baseline(rig),
+            store=str(store.path), teeth=cfg.gear.teeth,
+            samples_per_rev=cfg.gear.samples_per_rev, tsa_revs=mon.tsa_revs)
+    except ib.BaselineError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 class MonitorNode:
-    def __init__(self, cfg: Config, bus: Bus) -> None:
+    def __init__(self, cfg: Config, bus: Bus, *, fresh_baseline: bool = False) -> None:
         self.cfg, self.bus = cfg, bus
         g = cfg.gear
         self.rig = cfg.rig
         self.spr = g.samples_per_rev
-        self.samples = SampleInbox("monitor", self.spr, maxsize=16384)
+        self.samples = SampleInbox("monitor", self.spr, maxsize=16384, channels=None)
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
+        self.store = AlertStore(Path(cfg.monitor.data_dir) / "alerts.sqlite")
+        self.choice = load_choice(cfg, self.store, fresh=fresh_baseline)
         bus.subscribe(keys.SENSOR_ACCEL, self.samples)
         bus.subscribe(keys.CONTROL_STATE, self.states)
         bus.queryable(f"{keys.MONITOR_ALERT_HISTORY}/**", self.queries)
@@ -101,30 +173,31 @@ class MonitorNode:
         self.metrics_pub = bus.publisher(keys.MONITOR_METRICS, control=False)
         self.tfd_pub = bus.publisher(keys.MONITOR_TFD, control=False)
         bus.declare_alive()
-        self.store = AlertStore(Path(cfg.monitor.data_dir) / "alerts.sqlite")
-        self.baseline_file = Path(cfg.monitor.baseline_file) if cfg.monitor.baseline_file \
-            else None
-        baseline = self.store.load_baseline(self.rig)
-        if self.baseline_file is not None and self.baseline_file.exists():
-            try:
-                baseline = fd.Baseline.from_json(self.baseline_file.read_text())
-            except (OSError, ValueError) as exc:
-                raise ConfigError(f"monitor.baseline_file = {str(self.baseline_file)!r}: "
-                                  f"{exc}") from None
         self.policy = tooth_fault_policy(cfg)
         active = set(self.store.active_kinds(self.rig))
-        self.tooth = self.policy.initial_state(baseline, active="tooth_fault" in active)
-        self.flags = AlertFlags.restored(active - {"tooth_fault"},
+        self.tooth = self.policy.initial_state(self.choice.tooth,
+                                               active="tooth_fault" in active)
+        self.flags = AlertFlags.restored(active - {"tooth_fault", "indicator_excursion"},
                                          clear_revs=self.policy.clear_revs)
+        self.judge = None if self.choice.indicators is None else ib.ExcursionJudge(
+            self.choice.indicators, excursion_policy(cfg)).restored(
+                self.store.active_excursions(self.rig))
+        self.learning: list[np.ndarray] = []  # (signals, spr) per revolution, until learned
+        self.running: dict[str, IndicatorState] = {}  # NA4/NB4 history without a baseline
         self.analysis = analysis_options(cfg)
+        self.geometry = FusionGeometry(g.sensor_radius_m, g.pitch_radius_m,
+                                       g.pressure_angle_deg)
         self.history: collections.deque[np.ndarray] = collections.deque(
-            maxlen=max(TSA_REVS, cfg.monitor.window_samples // self.spr))
-        self.indicator_state: gear_metrics.IndicatorState | None = None
+            maxlen=max(cfg.monitor.tsa_revs, cfg.monitor.window_samples // self.spr))
+        self.plan: SignalPlan | None = None
+        self.stream_epoch: int | None = None
+        self.stream_since = 0.0  # monotonic time the stream's first block arrived
+        self.asked_at = -math.inf
+        self.stream_warned = False
+        self.layout_unknown_revs = 0
+        self.written = False  # the baseline file of choice.write_to
         self.commands = CommandHistory(cfg.controller.delay_revs)
-        if baseline is not None:
-            log.info("baseline loaded: residual rms %.4g m/s² (scaled MAD %.2g) over %d "
-                     "revolutions", baseline.median_m_per_s2, baseline.scaled_mad_m_per_s2,
-                     baseline.revs)
+        log.info("baseline: %s", self.choice.describe())
 
     # -- alerts -----------------------------------------------------------------------------
     def _alert(self, kind: str, severity: str, rev: int, message: str,
@@ -176,17 +249,95 @@ class MonitorNode:
                    "Control commands are back; the actuators are driven again.",
                    {"peak_force_n": s.peak_force_n})
 
+    # -- the sensor stream -------------------------------------------------------------
+    def on_block(self, revolutions: list[Revolution]) -> None:
+        """The revolutions one block completed (a new stream: find its layout first)."""
+        if self.samples.epoch != self.stream_epoch:
+            self.stream_epoch = self.samples.epoch
+            self.stream_since = time.monotonic()
+            self.plan, self.asked_at, self.stream_warned = None, -math.inf, False
+            self.history.clear()
+        if self.plan is None and self.samples.epoch is not None:
+            self._ask_layout()
+        for rev in revolutions:
+            self.on_revolution(rev)
+
+    def _sensor_info(self) -> SensorInfo | None:
+        """The sensor node's ``sensor/info`` answer for this stream (bounded wait), or None."""
+        for reply in self.bus.get(keys.SENSOR_INFO, timeout=INFO_TIMEOUT_S):
+            if not reply.ok:
+                continue
+            try:
+                info = decode(reply.payload, SensorInfo, key=reply.key)
+            except MessageError as exc:
+                self.samples.rejects.add("info", f"sensor/info answer: {exc}")
+                continue
+            if (len(info.channel_names) == self.samples.stream_channels
+                    and info.samples_per_rev == self.spr):
+                return info
+        return None
+
+    def _ask_layout(self) -> None:
+        now = time.monotonic()
+        if now - self.asked_at < INFO_RETRY_S:
+            return
+        self.asked_at = now
+        rows = self.samples.stream_channels
+        info = self._sensor_info()
+        if info is not None:
+            layout, how = SensorLayout.from_info(info), "from sensor/info"
+        elif rows == FUSION_SENSORS and now - self.stream_since >= ASSUME_AFTER_S:
+            layout = SensorLayout.report()
+            how = (f"ASSUMED to be the report's three tangential sensors: no sensor/info "
+                   f"answer in {ASSUME_AFTER_S:.0f} s")
+        else:
+            self._warn_once(f"no sensor/info answer yet for the new sensor stream of {rows} "
+                            "row(s): its revolutions are skipped (counted) until there is one")
+            return
+        try:
+            plan = plan_signals(layout, self.cfg.monitor.channels)
+        except LayoutError as exc:
+            self._warn_once(f"the sensor stream cannot be analysed: {exc}; its revolutions "
+                            "are skipped (counted) until a stream that can")
+            return
+        self._start(plan, layout, how)
+
+    def _warn_once(self, text: str) -> None:
+        if not self.stream_warned:
+            self.stream_warned = True
+            log.warning("%s", text)
+
+    def _start(self, plan: SignalPlan, layout: SensorLayout, how: str) -> None:
+        if self.learning and (self.plan is None or self.plan.names != plan.names):
+            self.learning = []  # other signals: learn the indicator baseline on these
+        self.running = {k: v for k, v in self.running.items() if k in plan.names}
+        self.plan = plan
+        log.info("sensor stream %x: %s (%s); analysing %s, primary %s",
+                 self.stream_epoch or 0, ", ".join(
+                     f"{n} ({m})" for n, m in zip(layout.names, layout.mountings, strict=True)),
+                 how, ", ".join(plan.names), plan.primary)
+        if self.choice.tooth_signal not in (None, plan.primary):
+            log.warning("the tooth-fault baseline was learned on %s, the primary signal is %s",
+                        self.choice.tooth_signal, plan.primary)
+        if self.judge is not None:
+            missing = [n for n in plan.names if n not in self.judge.baseline.indicators]
+            if missing:
+                log.warning("the indicator baseline has no %s: their indicators are published, "
+                            "not judged", ", ".join(missing))
+
     # -- revolutions ------------------------------------------------------------------------
     def on_revolution(self, r: Revolution) -> None:
-        g = self.cfg.gear
-        self.history.append(sensors.mesh_acceleration(
-            r.samples, sensor_radius_m=g.sensor_radius_m, pitch_radius_m=g.pitch_radius_m,
-            pressure_angle_deg=g.pressure_angle_deg))
+        if self.plan is None:
+            self.layout_unknown_revs += 1
+            return
+        signals = self.plan.extract(r.samples, self.geometry)
+        self.history.append(signals)
+        self._learn_indicators(signals, r.rev)
         window_revs = self.cfg.monitor.window_samples // self.spr
         if len(self.history) < window_revs:
             return  # the first analysis window is not full yet
         images = r.rev % self.cfg.monitor.tfd_every_revs == 0
-        window = np.concatenate(list(self.history)[-window_revs:])
+        window = np.concatenate([h[0] for h in list(self.history)[-window_revs:]])
         analysis = analyse_revolution(window, images=images, **self.analysis)
         self.tooth, verdict = self.policy.update(
             self.tooth, rev=r.rev, residual_rms_m_per_s2=analysis.residual_rms,
@@ -194,21 +345,98 @@ class MonitorNode:
         learned = verdict.learned
         if learned is not None:
             self.store.save_baseline(self.rig, learned)
-            if self.baseline_file is not None:
-                self.baseline_file.write_text(learned.to_json() + "\n")
-            log.info("baseline learned over revs up to %d: residual rms %.4g m/s² (scaled MAD "
-                     "%.2g)", r.rev, learned.median_m_per_s2, learned.scaled_mad_m_per_s2)
+            log.info("tooth-fault baseline learned on %s over revs up to %d: residual rms "
+                     "%.4g (scaled MAD %.2g)", self.plan.primary, r.rev,
+                     learned.median_m_per_s2, learned.scaled_mad_m_per_s2)
+            self._write_baseline_file()
         if verdict.change is not None:
             self._tooth_alert(r.rev, verdict, analysis, window)
+        indicators = self._judge_indicators(r.rev)
         self.flags, change, lost = self.flags.update_count("sensor_gap", self.samples.lost)
         self._raise_or_clear("sensor_gap", change, r.rev, "warning",
                              f"Sensor samples were lost ({lost} revolution(s) or blocks); "
                              "monitoring and control skip incomplete revolutions.",
                              "The sensor stream is complete again.",
                              {"gaps": float(self.samples.lost)})
-        self._publish_metrics(r.rev, analysis, verdict)
+        self._publish_metrics(r.rev, analysis, verdict, indicators)
         if images:
             self._publish_images(r.rev, analysis)
+
+    def _learn_indicators(self, signals: np.ndarray, rev: int) -> None:
+        """Collect revolutions for an indicator baseline learned in this run; learn it once
+        there are ``monitor.learn_revs``."""
+        assert self.plan is not None
+        if self.judge is not None:
+            return
+        self.learning.append(signals)
+        if len(self.learning) < self.cfg.monitor.learn_revs:
+            return
+        baseline = ib.learn_baseline(np.stack(self.learning, axis=1), channels=self.plan.names,
+                                     teeth=self.cfg.gear.teeth,
+                                     tsa_revs=self.cfg.monitor.tsa_revs)
+        self.learning = []
+        self.judge = ib.ExcursionJudge(baseline, excursion_policy(self.cfg))
+        self.store.save_indicator_baseline(self.rig, baseline)
+        log.info("indicator baseline learned over revs up to %d (%d revolutions, TSA of %d) "
+                 "for %s", rev, baseline.learned_revs, baseline.tsa_revs,
+                 ", ".join(baseline.channels))
+        self._write_baseline_file()
+
+    def _write_baseline_file(self) -> None:
+        """Write the baseline file of ``choice.write_to`` once both parts are learned."""
+        path, judge, tooth = self.choice.write_to, self.judge, self.tooth.baseline
+        if path is None or self.written or judge is None or tooth is None:
+            return
+        assert self.plan is not None
+        both = replace(judge.baseline, tooth_fault=ib.ToothFaultSection(self.plan.primary,
+                                                                        tooth))
+        partial = Path(f"{path}.partial")
+        try:
+            partial.write_text(both.to_json() + "\n")
+            os.replace(partial, path)
+        except OSError as exc:
+            log.error("the learned baseline could not be written to %s: %s", path, exc)
+            return
+        self.written = True
+        log.info("baseline file written: %s", path)
+
+    def _judge_indicators(self, rev: int) -> dict[str, dict[str, float]]:
+        """Every signal's indicators on the TSA of its last ``tsa_revs`` revolutions (none
+        before there are that many), judged when there is a baseline."""
+        assert self.plan is not None
+        k = self.cfg.monitor.tsa_revs
+        if len(self.history) < k:
+            return {}
+        judge = self.judge
+        indicators, self.running = signal_indicators(
+            np.stack(list(self.history)[-k:], axis=1), names=self.plan.names,
+            teeth=self.cfg.gear.teeth, reference=None if judge is None
+            else judge.baseline.reference, running=self.running)
+        if judge is not None:
+            self.judge, events = judge.update(audible(
+                indicators, judge.baseline, floor=self.cfg.monitor.indicator_floor_rms),
+                rev=rev)
+            for event in events:
+                self._excursion_alert(event)
+        return indicators
+
+    def _excursion_alert(self, e: ib.ExcursionEvent) -> None:
+        raised = e.type == "indicator_excursion"
+        ratio = "" if e.baseline_median == 0 else f", ×{e.value / e.baseline_median:.2f}"
+        values = {f"{e.indicator}{SEPARATOR}{e.channel}": e.value,
+                  "baseline_median": e.baseline_median, "baseline_scale": e.baseline_scale,
+                  "scale_units": e.scale_units}
+        policy = excursion_policy(self.cfg)
+        if raised:
+            text = (f"Indicator {e.indicator} of {e.channel} = {e.value:.4g} is off its "
+                    f"healthy baseline {e.baseline_median:.4g} ± {e.baseline_scale:.3g} "
+                    f"({e.scale_units:+.1f} scales{ratio}) for {policy.raise_revs} "
+                    "revolutions: the gear's condition has changed; inspect it.")
+        else:
+            text = (f"Indicator {e.indicator} of {e.channel} = {e.value:.4g} is back within "
+                    f"{policy.clear_scale_units:g} scales of its baseline "
+                    f"{e.baseline_median:.4g} ± {e.baseline_scale:.3g}.")
+        self._alert("indicator_excursion", "alarm", e.rev, text, values, cleared=not raised)
 
     def _tooth_alert(self, rev: int, verdict: ToothVerdict, a: RevolutionAnalysis,
                      window: np.ndarray) -> None:
@@ -233,19 +461,19 @@ class MonitorNode:
                     "healthy level: inspect it for a crack.",
                     values, location=loc)
 
-    def _publish_metrics(self, rev: int, a: RevolutionAnalysis, verdict: ToothVerdict) -> None:
-        tsa = np.mean(np.stack(list(self.history)[-TSA_REVS:]), axis=0)
-        values, self.indicator_state = gear_metrics.condition_indicators(
-            tsa, teeth=self.cfg.gear.teeth, samples_per_rev=self.spr,
-            state=self.indicator_state)
+    def _publish_metrics(self, rev: int, a: RevolutionAnalysis, verdict: ToothVerdict,
+                         indicators: dict[str, dict[str, float]]) -> None:
+        assert self.plan is not None
         self.metrics_pub.send(Metrics, rev=rev, values=defined_values({
-            **values, "residual_rms_m_per_s2": a.residual_rms,
+            **metric_values(indicators, self.plan.primary),
+            "residual_rms_m_per_s2": a.residual_rms,
             "fault_angle_deg": a.location.angle_deg,
             "peak_to_background": a.location.peak_to_background,
             "signal_peak_to_background": a.signal_pbr,
             "swt_angle_deg": None if a.swt_location is None else a.swt_location.angle_deg,
             "residual_ratio": self.policy.healthy_ratio(self.tooth.baseline, a.residual_rms),
             "rejected": float(self.samples.rejects.total + self.states.rejects.total),
+            "layout_unknown_revs": float(self.layout_unknown_revs),
             "effort_n": self.commands.effort_n(rev),
             "control_transient": float(verdict.transient)}))
 
@@ -283,8 +511,7 @@ class MonitorNode:
                     self.on_controller(msg)
                 elif isinstance(msg, AllocatorState):
                     self.on_allocator(msg)
-            for rev in self.samples.next_revolutions(timeout=0):  # one block
-                self.on_revolution(rev)
+            self.on_block(self.samples.next_revolutions(timeout=0))  # one block
             if not self.samples.peek():
                 self.bus.wait(stop, WAIT_S)
         log.info("monitor stopped: %d alerts published, %d rejected %s, %d control "
@@ -292,6 +519,9 @@ class MonitorNode:
                  + self.states.rejects.total, dict(self.samples.rejects.counts
                                                    + self.states.rejects.counts),
                  self.tooth.transients)
+        if self.layout_unknown_revs:
+            log.info("%d revolutions skipped: the stream's layout was not known",
+                     self.layout_unknown_revs)
         self.store.close()
 
 
@@ -304,12 +534,13 @@ def _int_param(text: str | None) -> int | None:
         raise ValueError(f"{text!r} is not an integer revolution") from None
 
 
-def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:
+def run(cfg: Config, stop: threading.Event, credentials: Path, *,
+        fresh_baseline: bool = False) -> int:
     with ZenohBus(cfg.bus.router_endpoint, cfg.rig, "monitor", credentials,
                   stop=stop) as bus:
-        node = MonitorNode(cfg, bus)
-        log.info("monitor up: rig %s, %s + swt every revolution (hop %d), baseline %d revs, "
-                 "alerts in %s", cfg.rig, cfg.monitor.kernel, cfg.monitor.hop_samples,
-                 cfg.monitor.baseline_revs, cfg.monitor.data_dir)
+        node = MonitorNode(cfg, bus, fresh_baseline=fresh_baseline)
+        log.info("monitor up: rig %s, %s + swt every revolution (hop %d), indicators on TSAs "
+                 "of %d revolutions, alerts in %s", cfg.rig, cfg.monitor.kernel,
+                 cfg.monitor.hop_samples, cfg.monitor.tsa_revs, cfg.monitor.data_dir)
         node.run(stop)
     return 0

@@ -1,5 +1,9 @@
 """Durable alert history and learned baselines: one SQLite file under the data directory.
 
+Per rig it keeps the last tooth-fault residual baseline (``baselines``) and the last
+indicator baseline (``indicator_baselines``, the baseline file's JSON) learned by a monitor
+of that rig; which of them a monitor uses is decided by ``common.monitor_baseline``.
+
 An alert's ``id`` is its primary key, so storing the same alert twice (a restart replaying
 a revolution) keeps one copy. Every write commits before the alert is published.
 """
@@ -9,8 +13,10 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+from common import indicator_baseline as ib
 from common.fault_detection import Baseline
 from common.messages import MAX_REV, SEVERITY_RANK, Alert, decode
+from common.monitor_signals import SEPARATOR
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (
@@ -20,12 +26,14 @@ CREATE TABLE IF NOT EXISTS alerts (
 CREATE INDEX IF NOT EXISTS alerts_by_rev ON alerts (rig, rev);
 CREATE TABLE IF NOT EXISTS baselines (
     rig TEXT PRIMARY KEY, mean REAL NOT NULL, std REAL NOT NULL, revs INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS indicator_baselines (rig TEXT PRIMARY KEY, json TEXT NOT NULL);
 """
 
 
 class AlertStore:
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
         self.db = sqlite3.connect(path, check_same_thread=False)
         self.db.executescript(SCHEMA)
 
@@ -64,6 +72,19 @@ class AlertStore:
             latest[alert.kind] = alert
         return {kind: a for kind, a in latest.items() if not a.cleared}
 
+    def active_excursions(self, rig: str) -> set[tuple[str, str]]:
+        """(signal, indicator) of every ``indicator_excursion`` whose latest alert is a
+        raise (the evidence key ``<indicator>@<signal>`` names them)."""
+        active: dict[tuple[str, str], bool] = {}
+        for alert in self.query(rig):
+            if alert.kind != "indicator_excursion":
+                continue
+            for key in alert.evidence:
+                indicator, at, signal = key.partition(SEPARATOR)
+                if at:
+                    active[signal, indicator] = not alert.cleared
+        return {pair for pair, raised in active.items() if raised}
+
     def save_baseline(self, rig: str, baseline: Baseline) -> None:
         with self.db:
             self.db.execute("INSERT OR REPLACE INTO baselines VALUES (?, ?, ?, ?)",
@@ -74,3 +95,14 @@ class AlertStore:
         row = self.db.execute("SELECT mean, std, revs FROM baselines WHERE rig = ?",
                               (rig,)).fetchone()
         return None if row is None else Baseline(float(row[0]), float(row[1]), int(row[2]))
+
+    def save_indicator_baseline(self, rig: str, baseline: ib.Baseline) -> None:
+        with self.db:
+            self.db.execute("INSERT OR REPLACE INTO indicator_baselines VALUES (?, ?)",
+                            (rig, baseline.to_json()))
+
+    def load_indicator_baseline(self, rig: str) -> ib.Baseline | None:
+        """The stored indicator baseline; BaselineError if what is stored is malformed."""
+        row = self.db.execute("SELECT json FROM indicator_baselines WHERE rig = ?",
+                              (rig,)).fetchone()
+        return None if row is None else ib.Baseline.from_json(str(row[0]))
