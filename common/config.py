@@ -165,6 +165,12 @@ class MonitorConfig:
     indicator_learn_revs: int = _num(0, 0, 100000, "revolutions the indicator baseline is "
                                      "learned from when none is given (0: the minimum, "
                                      "tsa_revs + 19)")
+    learn_max_step_ratio: float = _num(0.1, 0.0, 1e6, "an indicator baseline learned in "
+                                       "this run comes from consecutive revolutions whose "
+                                       "applied command changed by at most this fraction "
+                                       "(Σ|ΔC| / Σ|C|): not from a converging controller "
+                                       "(with 1 % sensor noise the converged one changes its "
+                                       "command by 3 % a revolution, at most 6 %)")
     indicator_floor_rms: float = _num(1e-3, 0.0, 1e6, "TSA rms (the signal's unit) below "
                                       "which a signal's indicators are not judged (a "
                                       "signal at round-off has no shape)")

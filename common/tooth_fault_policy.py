@@ -74,6 +74,16 @@ class CommandHistory:
             return 0.0
         return float(np.sum(np.abs(now - before)))
 
+    def relative_step(self, rev: int) -> float:
+        """``Σ_n |C_n(rev) − C_n(rev − 1)| / Σ_n |C_n(rev)|``: how much the applied command
+        changed at the start of ``rev`` (0 when unknown or when both are zero; inf for a
+        step to a zero command)."""
+        step, now = self.step_n(rev), self.applied(rev)
+        if step == 0:
+            return 0.0
+        total = 0.0 if now is None else float(np.sum(np.abs(now)))
+        return step / total if total > 0 else math.inf
+
     def effort_n(self, rev: int) -> float:
         """The command computed after ``rev``, rms over orders (N); 0 if unknown."""
         c = self.commands.get(rev)

@@ -121,12 +121,13 @@ def test_baseline_file_lets_a_gear_cracked_from_the_start_be_caught(
         router: str, spawn: Spawn, tmp_path: Path, record: MonitorRecord,
         client: zenoh.Session) -> None:
     """Learn the baseline on a healthy gear into a file (written once both the tooth-fault
-    residual, 10 revolutions, and the indicators, 29, are learned); a monitor watching a
-    gear that is cracked from revolution 0 loads it and raises the alarm at once."""
+    residual, 10 revolutions, and the indicators, 29 once the controller has converged); a
+    monitor watching a gear that is cracked from revolution 0 loads it and raises the alarm
+    at once."""
     baseline = tmp_path / "baseline.json"
     start(spawn, router, client, tmp_path / "healthy",
-          {"monitor": {"baseline_file": str(baseline)}}, revs=32)
-    record.wait(lambda r: 31 in r.metrics, 60)
+          {"monitor": {"baseline_file": str(baseline)}}, revs=40)
+    record.wait(lambda r: 39 in r.metrics, 60)
     written = json.loads(baseline.read_text())
     assert written["tooth_fault"]["revs"] == 10 and written["tooth_fault"]["signal"] == "fused"
     assert list(written["channels"]) == ["fused"] and written["learned_revs"] == 29
@@ -171,6 +172,10 @@ def test_no_false_alarm_in_2000_noisy_healthy_revolutions(
           f"ratio of judged revolutions: median {np.median(judged):.2f}, max "
           f"{max(judged):.2f}; {skipped:.0f} control-transient revolutions not judged")
     assert skipped <= 0.01 * revs  # it looked, rather than passing by not looking
+    # the indicator baseline is learned once the controller has converged (rev < 100), and
+    # every indicator of the fused signal is judged from then on
+    judging = [r for r, m in rec.metrics.items() if m.values.get("indicators_judged", 0) >= 10]
+    assert min(judging) < 100 and len(judging) == revs - min(judging)
 
 
 def history(client: zenoh.Session) -> list[Alert]:

@@ -196,6 +196,7 @@ class MonitorNode:
         self.stream_warned = False
         self.layout_unknown_revs = 0
         self.written = False  # the baseline file of choice.write_to
+        self.judged = 0  # (signal, indicator) pairs judged in the latest revolution
         self.commands = CommandHistory(cfg.controller.delay_revs)
         log.info("baseline: %s", self.choice.describe())
 
@@ -364,9 +365,13 @@ class MonitorNode:
 
     def _learn_indicators(self, signals: np.ndarray, rev: int) -> None:
         """Collect revolutions for an indicator baseline learned in this run; learn it once
-        there are ``monitor.learn_revs``."""
+        there are ``monitor.learn_revs`` consecutive ones with a steady command (a
+        converging controller changes every indicator of the signal it controls)."""
         assert self.plan is not None
         if self.judge is not None:
+            return
+        if self.commands.relative_step(rev) > self.cfg.monitor.learn_max_step_ratio:
+            self.learning = []
             return
         self.learning.append(signals)
         if len(self.learning) < self.cfg.monitor.learn_revs:
@@ -412,10 +417,13 @@ class MonitorNode:
             np.stack(list(self.history)[-k:], axis=1), names=self.plan.names,
             teeth=self.cfg.gear.teeth, reference=None if judge is None
             else judge.baseline.reference, running=self.running)
+        self.judged = 0
         if judge is not None:
-            self.judge, events = judge.update(audible(
-                indicators, judge.baseline, floor=self.cfg.monitor.indicator_floor_rms),
-                rev=rev)
+            heard = audible(indicators, judge.baseline,
+                            floor=self.cfg.monitor.indicator_floor_rms)
+            self.judged = sum(len(judge.baseline.indicators.get(signal, {}).keys() & values)
+                              for signal, values in heard.items())
+            self.judge, events = judge.update(heard, rev=rev)
             for event in events:
                 self._excursion_alert(event)
         return indicators
@@ -474,6 +482,7 @@ class MonitorNode:
             "residual_ratio": self.policy.healthy_ratio(self.tooth.baseline, a.residual_rms),
             "rejected": float(self.samples.rejects.total + self.states.rejects.total),
             "layout_unknown_revs": float(self.layout_unknown_revs),
+            "indicators_judged": float(self.judged),
             "effort_n": self.commands.effort_n(rev),
             "control_transient": float(verdict.transient)}))
 
