@@ -376,8 +376,10 @@ def run_controller(args: argparse.Namespace) -> int:
 
 
 def run_monitor(args: argparse.Namespace) -> int:
+    from services.monitor.service import check_baseline_file
     from services.monitor.service import run as run_service
 
+    check_baseline_file(load_config(args))  # a bad file: exit 2 before waiting for a router
     return _run_service("monitor", functools.partial(
         run_service, fresh_baseline=args.fresh_baseline), args)
 

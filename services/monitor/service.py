@@ -129,9 +129,10 @@ def excursion_policy(cfg: Config) -> ib.ExcursionPolicy:
         clear_scale_units=m.excursion_clear_scale_units)
 
 
-def load_choice(cfg: Config, store: AlertStore, *, fresh: bool) -> BaselineChoice:
-    """The baselines this monitor starts with (common.monitor_baseline); ConfigError (one
-    line) for an unreadable or malformed ``monitor.baseline_file``."""
+def load_choice(cfg: Config, store: AlertStore | None, *, fresh: bool) -> BaselineChoice:
+    """The baselines this monitor starts with (common.monitor_baseline; ``store`` None: as
+    if it were empty); ConfigError (one line) for an unreadable or malformed
+    ``monitor.baseline_file``."""
     mon, rig = cfg.monitor, cfg.rig
     file = mon.baseline_file or None
     text = None
@@ -140,19 +141,26 @@ def load_choice(cfg: Config, store: AlertStore, *, fresh: bool) -> BaselineChoic
             text = Path(file).read_text()
         except OSError as exc:
             raise ConfigError(f"monitor.baseline_file = {file!r}: {exc.strerror}") from None
+    asked = store is not None and not fresh and file is None
     try:
-        stored = None if fresh or file is not None else store.load_indicator_baseline(rig)
+        stored = store.load_indicator_baseline(rig) if asked and store else None
     except ib.BaselineError as exc:
         log.warning("the indicator baseline in the store is not used: %s", exc)
         stored = None
     try:
         return choose_baseline(
             fresh=fresh, file=file, file_text=text, stored_indicators=stored,
-            stored_tooth=None if fresh or file is not None else store.load_baseline(rig),
-            store=str(store.path), teeth=cfg.gear.teeth,
+            stored_tooth=store.load_baseline(rig) if asked and store else None,
+            store="" if store is None else str(store.path), teeth=cfg.gear.teeth,
             samples_per_rev=cfg.gear.samples_per_rev, tsa_revs=mon.tsa_revs)
     except ib.BaselineError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def check_baseline_file(cfg: Config) -> None:
+    """ConfigError (one line) now, before any connection, if ``monitor.baseline_file``
+    exists and cannot be used."""
+    load_choice(cfg, None, fresh=False)
 
 
 class MonitorNode:
