@@ -5,6 +5,8 @@ stored and restored after a restart (``--fresh-baseline`` ignores the store)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,7 @@ from common.config import Config, override
 from common.messages import Alert, Metrics, SampleBlock, SensorInfo, decode
 from services.monitor import service
 from services.monitor.service import MonitorNode
+from services.procs import ROOT
 
 SPR = 512
 TEETH = 16
@@ -171,3 +174,22 @@ def test_excursion_raised_named_stored_and_restored(tmp_path: Path) -> None:
     again.store.close()
     fresh = rig.monitor(fresh=True)
     assert fresh.judge is None and "--fresh-baseline" in fresh.choice.describe()
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ("{not json", "not a baseline file"),
+    ('{"median_m_per_s2": 0.05, "scaled_mad_m_per_s2": 0.01, "revs": 10}',
+     "tooth-fault-only baseline of an earlier MeshGuard")])
+def test_a_bad_baseline_file_is_one_line_and_exit_2(tmp_path: Path, text: str, words: str
+                                                    ) -> None:
+    """Before any connection (no router here): one line naming the file, exit 2."""
+    bad = tmp_path / "baseline.json"
+    bad.write_text(text)
+    config = tmp_path / "monitor.toml"
+    config.write_text(f'[monitor]\nbaseline_file = "{bad}"\ndata_dir = "{tmp_path}"\n')
+    done = subprocess.run([sys.executable, "-m", "services.cli", "run", "monitor", "--config",
+                           str(config), "--router", "tcp/127.0.0.1:9"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bad) in lines[0] and words in lines[0], lines
