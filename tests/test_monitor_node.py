@@ -1,7 +1,8 @@
 """The monitor's wiring on an in-memory bus: streams of any row count, the layout asked from
 ``sensor/info`` per stream (skipped and counted until known, a three-row stream assumed the
-report's after a while), per-channel metrics, and ``indicator_excursion`` alerts that are
-stored and restored after a restart (``--fresh-baseline`` ignores the store)."""
+report's, as the controller takes it), per-channel metrics, and ``indicator_excursion``
+alerts that are stored and restored after a restart (``--fresh-baseline`` ignores the
+store)."""
 
 from __future__ import annotations
 
@@ -98,7 +99,9 @@ class Rig:
 
 @pytest.fixture(autouse=True)
 def ask_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No wait between two sensor/info queries, and none for an answer that cannot come."""
     monkeypatch.setattr(service, "INFO_RETRY_S", 0.0)
+    monkeypatch.setattr(service, "INFO_TIMEOUT_S", 0.01)
 
 
 @pytest.mark.parametrize("rows", [1, 4, 16])
@@ -130,8 +133,7 @@ def test_unanswered_stream_is_skipped_and_counted_until_it_is_described(tmp_path
 
 @pytest.mark.parametrize(("rows", "analysed"), [(3, True), (4, False)])
 def test_only_an_unanswered_three_row_stream_is_assumed_the_reports(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rows: int, analysed: bool) -> None:
-    monkeypatch.setattr(service, "ASSUME_AFTER_S", 0.0)
+        tmp_path: Path, rows: int, analysed: bool) -> None:
     rig = Rig(tmp_path)
     rig.feed(2, rows)
     metrics, _ = rig.published()

@@ -1,15 +1,16 @@
 """The condition monitor: sensor/accel + control/state → monitor/alerts, metrics, tfd.
 
 A sensor stream has 1–16 rows (``SampleInbox(channels=None)``). On each new stream (a new
-epoch of the sensor node) the monitor asks ``sensor/info`` (a bounded query, retried every
-``INFO_RETRY_S``) for the rows' names and mountings; until it knows them it skips the
-stream's revolutions and counts them (``layout_unknown_revs`` in its metrics). A stream of
-three rows that stays unanswered for ``ASSUME_AFTER_S`` is taken to be the report's three
-tangential sensors (the simulated plant's layout; a warning says so), because a three-row
-stream without a sensor node to describe it comes from a plant whose answer was lost, and
-fusing three housing channels at worst produces a signal no baseline knows. Any other row
-count waits for an answer. ``common.monitor_signals`` then picks the signals (the fused
-torsional signal and/or the channels of ``monitor.channels``) and the primary one.
+epoch of the sensor node) the monitor asks ``sensor/info`` for the rows' names and mountings
+(``services.sensor_stream.ask_layout``, as the controller does; at most ``INFO_TIMEOUT_S``);
+until it knows them it skips the stream's revolutions and counts them
+(``layout_unknown_revs`` in its metrics), asking again after ``INFO_RETRY_S``, doubling up to
+``INFO_RETRY_MAX_S``. An unanswered stream of three rows is taken at once to be the report's
+three tangential sensors (the simulated plant's layout, and every earlier sensor node's; a
+warning says so), as the controller takes it: both then read the same rows, and at worst three
+housing channels are fused into a signal no baseline knows. ``common.monitor_signals`` then
+picks the signals (the fused torsional signal and/or the channels of ``monitor.channels``) and
+the primary one.
 
 Per completed revolution: on the primary signal ``common.monitoring.analyse_revolution``
 (pseudo-WVD and SWT of the signal and of its residual, fault location) and the tooth-fault
@@ -62,11 +63,8 @@ from common.messages import (
     Alert,
     AllocatorState,
     ControllerState,
-    MessageError,
     Metrics,
-    SensorInfo,
     TfdFrame,
-    decode,
 )
 from common.monitor_baseline import BaselineChoice, choose_baseline
 from common.monitor_signals import (
@@ -85,12 +83,13 @@ from common.monitoring import (
     image_db,
 )
 from common.revolution import Revolution
-from common.sensor_layout import FUSION_SENSORS, LayoutError, SensorLayout
+from common.sensor_layout import LayoutError, SensorLayout
 from common.tooth_fault_policy import (
     CommandHistory,
     ToothFaultPolicy,
     ToothVerdict,
 )
+from services.sensor_stream import ask_layout
 
 from .store import AlertStore
 
@@ -98,8 +97,8 @@ log = logging.getLogger("meshguard.monitor")
 IMAGE_ORDERS = 64  # rows of a published TFD image
 WAIT_S = 1.0  # longest wait for a block, a state or a query before looking again
 INFO_TIMEOUT_S = 0.5  # longest wait for a sensor/info answer (the loop waits meanwhile)
-INFO_RETRY_S = 1.0  # between two sensor/info queries of a stream not yet described
-ASSUME_AFTER_S = 5.0  # a three-row stream unanswered this long: the report's layout
+INFO_RETRY_S = 1.0  # first wait before asking again about a stream not yet described
+INFO_RETRY_MAX_S = 30.0  # ... doubling up to this
 
 
 def analysis_options(cfg: Config) -> dict[str, Any]:
@@ -199,8 +198,8 @@ class MonitorNode:
             maxlen=max(cfg.monitor.tsa_revs, cfg.monitor.window_samples // self.spr))
         self.plan: SignalPlan | None = None
         self.stream_epoch: int | None = None
-        self.stream_since = 0.0  # monotonic time the stream's first block arrived
-        self.asked_at = -math.inf
+        self.asked_at = -math.inf  # monotonic time of the last sensor/info query
+        self.retry_s = INFO_RETRY_S
         self.stream_warned = False
         self.layout_unknown_revs = 0
         self.written = False  # the baseline file of choice.write_to
@@ -263,45 +262,27 @@ class MonitorNode:
         """The revolutions one block completed (a new stream: find its layout first)."""
         if self.samples.epoch != self.stream_epoch:
             self.stream_epoch = self.samples.epoch
-            self.stream_since = time.monotonic()
             self.plan, self.asked_at, self.stream_warned = None, -math.inf, False
+            self.retry_s = INFO_RETRY_S
             self.history.clear()
         if self.plan is None and self.samples.epoch is not None:
             self._ask_layout()
         for rev in revolutions:
             self.on_revolution(rev)
 
-    def _sensor_info(self) -> SensorInfo | None:
-        """The sensor node's ``sensor/info`` answer for this stream (bounded wait), or None."""
-        for reply in self.bus.get(keys.SENSOR_INFO, timeout=INFO_TIMEOUT_S):
-            if not reply.ok:
-                continue
-            try:
-                info = decode(reply.payload, SensorInfo, key=reply.key)
-            except MessageError as exc:
-                self.samples.rejects.add("info", f"sensor/info answer: {exc}")
-                continue
-            if (len(info.channel_names) == self.samples.stream_channels
-                    and info.samples_per_rev == self.spr):
-                return info
-        return None
-
     def _ask_layout(self) -> None:
+        """Ask ``sensor/info`` (services.sensor_stream.ask_layout, as the controller does);
+        unanswered, ask again after ``INFO_RETRY_S``, doubling up to ``INFO_RETRY_MAX_S``."""
         now = time.monotonic()
-        if now - self.asked_at < INFO_RETRY_S:
+        if now - self.asked_at < self.retry_s:
             return
         self.asked_at = now
-        rows = self.samples.stream_channels
-        info = self._sensor_info()
-        if info is not None:
-            layout, how = SensorLayout.from_info(info), "from sensor/info"
-        elif rows == FUSION_SENSORS and now - self.stream_since >= ASSUME_AFTER_S:
-            layout = SensorLayout.report()
-            how = (f"ASSUMED to be the report's three tangential sensors: no sensor/info "
-                   f"answer in {ASSUME_AFTER_S:.0f} s")
-        else:
-            self._warn_once(f"no sensor/info answer yet for the new sensor stream of {rows} "
-                            "row(s): its revolutions are skipped (counted) until there is one")
+        layout = ask_layout(self.bus, self.samples.stream_channels, log,
+                            timeout_s=INFO_TIMEOUT_S)
+        if layout is None:
+            self.retry_s = min(2 * self.retry_s, INFO_RETRY_MAX_S)
+            self._warn_once("the new sensor stream's revolutions are skipped (counted) until "
+                            "sensor/info describes it")
             return
         try:
             plan = plan_signals(layout, self.cfg.monitor.channels)
@@ -309,22 +290,22 @@ class MonitorNode:
             self._warn_once(f"the sensor stream cannot be analysed: {exc}; its revolutions "
                             "are skipped (counted) until a stream that can")
             return
-        self._start(plan, layout, how)
+        self._start(plan, layout)
 
     def _warn_once(self, text: str) -> None:
         if not self.stream_warned:
             self.stream_warned = True
             log.warning("%s", text)
 
-    def _start(self, plan: SignalPlan, layout: SensorLayout, how: str) -> None:
+    def _start(self, plan: SignalPlan, layout: SensorLayout) -> None:
         if self.learning and (self.plan is None or self.plan.names != plan.names):
             self.learning = []  # other signals: learn the indicator baseline on these
         self.running = {k: v for k, v in self.running.items() if k in plan.names}
         self.plan = plan
-        log.info("sensor stream %x: %s (%s); analysing %s, primary %s",
-                 self.stream_epoch or 0, ", ".join(
-                     f"{n} ({m})" for n, m in zip(layout.names, layout.mountings, strict=True)),
-                 how, ", ".join(plan.names), plan.primary)
+        log.info("sensor stream %x: %s; analysing %s, primary %s", self.stream_epoch or 0,
+                 ", ".join(f"{n} ({m})" for n, m in
+                           zip(layout.names, layout.mountings, strict=True)),
+                 ", ".join(plan.names), plan.primary)
         if self.choice.tooth_signal not in (None, plan.primary):
             log.warning("the tooth-fault baseline was learned on %s, the primary signal is %s",
                         self.choice.tooth_signal, plan.primary)
