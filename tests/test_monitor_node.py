@@ -195,3 +195,11 @@ def test_a_bad_baseline_file_is_one_line_and_exit_2(tmp_path: Path, text: str, w
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and words in lines[0], lines
+
+
+def test_run_monitor_takes_fresh_baseline() -> None:
+    from services.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["run", "monitor", "--fresh-baseline"]).fresh_baseline is True
+    assert parse(["run", "monitor"]).fresh_baseline is False

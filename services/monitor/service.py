@@ -369,7 +369,8 @@ class MonitorNode:
                                      teeth=self.cfg.gear.teeth,
                                      tsa_revs=self.cfg.monitor.tsa_revs)
         self.learning = []
-        self.judge = ib.ExcursionJudge(baseline, excursion_policy(self.cfg))
+        self.judge = ib.ExcursionJudge(baseline, excursion_policy(self.cfg)).restored(
+            self.store.active_excursions(self.rig))  # an earlier run's raised ones clear
         self.store.save_indicator_baseline(self.rig, baseline)
         log.info("indicator baseline learned over revs up to %d (%d revolutions, TSA of %d) "
                  "for %s", rev, baseline.learned_revs, baseline.tsa_revs,
