@@ -203,3 +203,14 @@ def test_run_monitor_takes_fresh_baseline() -> None:
     parse = build_parser().parse_args
     assert parse(["run", "monitor", "--fresh-baseline"]).fresh_baseline is True
     assert parse(["run", "monitor"]).fresh_baseline is False
+
+
+@pytest.mark.parametrize(("names", "learned"), [(("a1", "a2"), True), (("b1", "b2"), False)])
+def test_a_restarted_stream_of_the_same_signals_goes_on_learning(
+        tmp_path: Path, names: tuple[str, ...], learned: bool) -> None:
+    rig = Rig(tmp_path)
+    rig.new_stream(sensor_info(("a1", "a2")))
+    rig.feed(10, 2)
+    rig.new_stream(sensor_info(names))  # the sensor node restarted
+    rig.feed(rig.cfg.monitor.learn_revs - 10, 2)
+    assert (rig.node.judge is not None) == learned

@@ -196,7 +196,8 @@ class MonitorNode:
                                        g.pressure_angle_deg)
         self.history: collections.deque[np.ndarray] = collections.deque(
             maxlen=max(cfg.monitor.tsa_revs, cfg.monitor.window_samples // self.spr))
-        self.plan: SignalPlan | None = None
+        self.plan: SignalPlan | None = None  # of the current stream (None: not known yet)
+        self.names: tuple[str, ...] = ()  # the signals of the last stream that had a plan
         self.stream_epoch: int | None = None
         self.asked_at = -math.inf  # monotonic time of the last sensor/info query
         self.retry_s = INFO_RETRY_S
@@ -298,10 +299,10 @@ class MonitorNode:
             log.warning("%s", text)
 
     def _start(self, plan: SignalPlan, layout: SensorLayout) -> None:
-        if self.learning and (self.plan is None or self.plan.names != plan.names):
+        if self.learning and self.names != plan.names:
             self.learning = []  # other signals: learn the indicator baseline on these
         self.running = {k: v for k, v in self.running.items() if k in plan.names}
-        self.plan = plan
+        self.plan, self.names = plan, plan.names
         log.info("sensor stream %x: %s; analysing %s, primary %s", self.stream_epoch or 0,
                  ", ".join(f"{n} ({m})" for n, m in
                            zip(layout.names, layout.mountings, strict=True)),
