@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from common import keys
-from common.bus import Inbox, MemoryNetwork, MemoryQuery, QueryInbox
+from common.bus import Inbox, MemoryBus, MemoryNetwork, MemoryQuery, QueryInbox
 from common.config import Config, override
 from common.messages import Alert, Metrics, SampleBlock, SensorInfo, decode
 from services.monitor import service
@@ -62,6 +62,7 @@ class Rig:
         self.network.bus("rig1", "viewer").subscribe("monitor/**", self.out)
         self.node = self.monitor()
         self.rng = np.random.default_rng(0)
+        self.sensor: MemoryBus | None = None
         self.new_stream()
 
     def monitor(self, *, fresh: bool = False) -> MonitorNode:
@@ -69,7 +70,9 @@ class Rig:
 
     def new_stream(self, info: SensorInfo | None = None) -> None:
         """A (re)started sensor node: a new epoch, indices from 0; answering ``info``."""
-        bus = self.network.bus("rig1", "daq")
+        if self.sensor is not None:
+            self.sensor.close()  # the node before it is gone, and its queryable with it
+        bus = self.sensor = self.network.bus("rig1", "daq")
         if info is not None:
             bus.queryable(keys.SENSOR_INFO, Answering(info))
         self.pub = bus.publisher(keys.SENSOR_ACCEL, control=False)
