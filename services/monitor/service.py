@@ -273,15 +273,16 @@ class MonitorNode:
 
     def _ask_layout(self) -> None:
         """Ask ``sensor/info`` (services.sensor_stream.ask_layout, as the controller does);
-        unanswered, ask again after ``INFO_RETRY_S``, doubling up to ``INFO_RETRY_MAX_S``."""
+        unanswered or not analysable, ask again after ``INFO_RETRY_S``, doubling up to
+        ``INFO_RETRY_MAX_S``."""
         now = time.monotonic()
         if now - self.asked_at < self.retry_s:
             return
         self.asked_at = now
         layout = ask_layout(self.bus, self.samples.stream_channels, log,
                             timeout_s=INFO_TIMEOUT_S)
+        self.retry_s = min(2 * self.retry_s, INFO_RETRY_MAX_S)  # for the next ask, if any
         if layout is None:
-            self.retry_s = min(2 * self.retry_s, INFO_RETRY_MAX_S)
             self._warn_once("the new sensor stream's revolutions are skipped (counted) until "
                             "sensor/info describes it")
             return
