@@ -68,8 +68,12 @@ class CommandHistory:
 
     def step_n(self, rev: int) -> float:
         """``Σ_n |C_n(rev) − C_n(rev − 1)|`` (N) of the applied commands: the force step at
-        the start of revolution ``rev``; 0 if either command is unknown."""
+        the start of revolution ``rev``; 0 if either command is unknown. The revolutions
+        ``0 … delay_revs`` of a stream run on the controller's zero start-up commands, so
+        the first computed command is a step from zero."""
         now, before = self.applied(rev), self.applied(rev - 1)
+        if before is None and now is not None and rev - 1 <= self.delay_revs:
+            before = np.zeros_like(now)
         if now is None or before is None:
             return 0.0
         return float(np.sum(np.abs(now - before)))
@@ -142,8 +146,10 @@ class ToothFaultPolicy:
     learn_ringing_share, skip_ringing_share : float
         The control-transient gates (module docstring).
     skip_revs : int
-        Revolutions at the start never learned from (the plant's start-up ringing decays by
-        e⁻¹⁹ per revolution).
+        Revolutions at the start of a stream (revolution numbers below it: a sensor node
+        counts from 0 when it starts) never learned from nor judged: the plant's start-up
+        ringing, which decays by e⁻¹⁹ per revolution, is no tooth fault — with a baseline
+        from a file or an earlier run it was judged at once and raised a false alarm.
     clear_revs : int
         Quiet judged revolutions before a raised alert clears.
     """
@@ -231,7 +237,7 @@ class ToothFaultPolicy:
                 learned = learner.baseline()
             state = replace(state, learner=learner, baseline=learned)
         baseline = state.baseline
-        if baseline is None or transient or not math.isfinite(residual):
+        if baseline is None or transient or rev < self.skip_revs or not math.isfinite(residual):
             return state, ToothVerdict(ringing, transient, learned, False, None, None,
                                        "warning")
         evidence = baseline.exceeds(residual, sigma=self.evidence_sigma,

@@ -26,7 +26,7 @@ POLICY = ToothFaultPolicy(floor_m_per_s2=0.01, baseline_revs=5, **MESH)
 ONE_MS2_STEP_N = 1.0 / POLICY.ringing_rms(1.0)
 
 
-def feed(state: ToothFaultState, residuals: list[float], *, first_rev: int = 0,
+def feed(state: ToothFaultState, residuals: list[float], *, first_rev: int = POLICY.skip_revs,
          steps: list[float] | None = None, policy: ToothFaultPolicy = POLICY
          ) -> tuple[ToothFaultState, list[ToothVerdict]]:
     verdicts = []
@@ -45,7 +45,8 @@ def learned(median: float = 1.0, mad: float = 0.05) -> ToothFaultState:
 def test_the_baseline_is_learned_after_the_start_up_revolution_over_baseline_revs() -> None:
     """Rev 0 (the start-up ringing, 100 m/s² here) is never learned from; revs 1–5 are,
     and the baseline completes on rev 5 with their median."""
-    state, verdicts = feed(POLICY.initial_state(), [100.0, 1.0, 1.2, 0.8, 1.1, 0.9, 50.0])
+    state, verdicts = feed(POLICY.initial_state(), [100.0, 1.0, 1.2, 0.8, 1.1, 0.9, 50.0],
+                           first_rev=0)
     assert [v.learned is not None for v in verdicts] == [False] * 5 + [True, False]
     base = verdicts[5].learned
     assert base is not None and base.revs == 5
@@ -57,7 +58,7 @@ def test_the_baseline_is_learned_after_the_start_up_revolution_over_baseline_rev
 
 
 def test_no_judgement_before_a_baseline() -> None:
-    state, verdicts = feed(POLICY.initial_state(), [0.0, 5.0, 5.0, 5.0])
+    state, verdicts = feed(POLICY.initial_state(), [0.0, 5.0, 5.0, 5.0], first_rev=0)
     assert all(v.change is None and not v.evidence and v.ratio is None for v in verdicts)
     assert state.alert == fd.Hysteresis(POLICY.clear_revs)
 
@@ -67,7 +68,7 @@ def test_revolutions_with_a_large_command_step_are_not_learned_from() -> None:
     transient for learning; one below it is learned."""
     residuals = [9.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7]
     steps = [0.0, 0.0, 1.5 * ONE_MS2_STEP_N, 1.2 * ONE_MS2_STEP_N, 0, 0, 0, 0]
-    state, verdicts = feed(POLICY.initial_state(), residuals, steps=steps)
+    state, verdicts = feed(POLICY.initial_state(), residuals, steps=steps, first_rev=0)
     assert verdicts[2].ringing_rms_m_per_s2 == pytest.approx(1.5)
     assert state.learner.values == (1.1, 1.3, 1.4, 1.5, 1.6)  # rev 2 skipped, rev 3 not
     assert [v.learned is not None for v in verdicts].index(True) == 6
@@ -235,3 +236,20 @@ def test_bad_parameters_are_refused(kw: dict[str, float], match: str) -> None:
     params: dict[str, float] = {"floor_m_per_s2": 0.01, "baseline_revs": 5, **MESH, **kw}
     with pytest.raises(ValueError, match=match):
         ToothFaultPolicy(**params)  # type: ignore[arg-type]
+
+
+def test_a_given_baseline_does_not_judge_the_start_up_revolution() -> None:
+    """A stream's revolution 0 rings from rest; with a baseline from a file or an earlier run
+    it used to be judged at once (a false ALARM "around 0°"). From ``skip_revs`` on it is."""
+    _, verdicts = feed(learned(), [80.0, 1.0, 80.0], first_rev=0)
+    assert [v.change for v in verdicts] == [None, None, "raise"]
+    assert not verdicts[0].evidence and verdicts[2].evidence
+
+
+def test_the_first_computed_command_steps_from_the_zero_start_up_commands() -> None:
+    """Revolutions 0 … delay_revs run on the controller's zero start-up commands: the first
+    command computed (after revolution 0, applied from 1 + delay_revs) is a step from zero,
+    not an unknown one (which hid that revolution's ringing and raised a false ALARM)."""
+    h = CommandHistory(delay_revs=1).add(0, [3 + 4j])
+    assert h.step_n(2) == 5.0
+    assert h.step_n(4) == 0.0  # later unknowns stay unknown

@@ -180,3 +180,19 @@ def test_up_source_replays_a_recording_through_every_service_and_exits_0(
                              text=True, timeout=120)
     assert refused.returncode == 2, refused.stderr[-2000:]
     assert "missing.csv" in refused.stderr and "not restarting it" in refused.stderr
+
+
+def test_a_second_run_on_the_stored_baseline_raises_no_false_alarm(tmp_path: Path) -> None:
+    """The second ``up`` on the same data directory judges from revolution 1 with the first
+    run's stored baseline (said in its log): the plant's start-up ringing at revolution 0
+    used to raise a false tooth_fault ALARM "around 0°"."""
+    runs = []
+    for _ in range(2):
+        done = subprocess.run(meshguard(
+            "up", "--router", f"tcp/127.0.0.1:{free_port()}", "--config", config(tmp_path),
+            "--no-dashboard", "--no-exporter", "--lockstep", "--speed", "0", "--revs", "25"),
+            cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs.append(done.stderr)
+    assert "tooth-fault baseline: the store's, from an earlier run" in runs[1]
+    assert "tooth_fault" not in runs[1]
