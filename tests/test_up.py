@@ -40,7 +40,7 @@ def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     proc = subprocess.run(meshguard("up", "--router", router, "--config", config(tmp_path),
                                     "--no-dashboard", "--no-exporter", "--lockstep",
                                     "--speed", "0", "--revs", "30",
-                                    "--scenario", "cracked", "--fault-onset-rev", "15"),
+                                    "--scenario", "cracked", "--fault-onset-rev", "20"),
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     pids = pids_from(proc.stdout.splitlines())
@@ -48,7 +48,9 @@ def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     assert all(gone(pid) for pid in pids.values())
     assert "plant of rig rig1 finished its revolutions" in proc.stderr
     assert "drained; stopping every service" in proc.stderr
-    assert "tooth_fault rev 15" in proc.stderr  # the monitor ran in the loop
+    # the monitor ran in the loop (it learns over revolutions 1–16: 10 of them, the start-up
+    # ringing and the adaptive transients left out, so the crack comes after)
+    assert "tooth_fault rev 20" in proc.stderr
 
 
 def test_status_lists_live_services_and_sigterm_stops_everything(tmp_path: Path) -> None:
