@@ -180,16 +180,20 @@ def _split_source(source: str) -> tuple[Scheme, Path]:
 # MCAP (a meshguard record run file)
 # --------------------------------------------------------------------------------------
 def _read_mcap(path: Path) -> tuple[FloatArray, tuple[str, ...], float]:
-    """The sensor stream of a run file: rows ``s0``, ``s1``, ...; already in the angle
-    domain (replay with ``--order-tracking none``). A gap is an error, not a shift."""
-    from .run_file import RunFileError, sample_stream
+    """The sensor stream of a run file, its rows named as the recorded ``sensor/info``
+    says (``s0``, ``s1``, ... when the run holds none); already in the angle domain (replay
+    with ``--order-tracking none``). A gap is an error, not a shift."""
+    from .run_file import RunFileError, recorded_info, sample_stream
 
     try:
         data, fs_hz = sample_stream(path)
+        info = recorded_info(path)
     except RunFileError as exc:
         raise FormatError(str(exc)) from None
     if data.shape[1] == 0:
         raise EmptyRecordingError(f"{path}: the run file holds no sensor/accel blocks")
+    if info is not None and len(info.channel_names) == data.shape[0]:
+        return data, tuple(info.channel_names), fs_hz
     return data, tuple(f"s{i}" for i in range(data.shape[0])), fs_hz
 
 

@@ -11,7 +11,9 @@ the channel :data:`GAPS_CHANNEL` (``{"key", "type", "kind", "expected", "got", "
 
 :class:`GapTracker` is the pure bookkeeping (state in the object, no I/O);
 :func:`read_run` reads a run file back, raising :class:`RunFileError` with one line for an
-empty, truncated or foreign file.
+empty, truncated or foreign file. The recorder also asks the sensor node's ``sensor/info``
+when a sensor stream starts and records the answer on ``meshguard/<rig>/sensor/info``, so a
+replay knows what each row is (:func:`recorded_info`).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .messages import Message, MessageError, SampleBlock, decode
+from .messages import Message, MessageError, SampleBlock, SensorInfo, decode
 
 __all__ = [
     "GAPS_CHANNEL",
@@ -36,6 +38,7 @@ __all__ = [
     "RunFileError",
     "RunMessage",
     "read_run",
+    "recorded_info",
     "sample_stream",
 ]
 
@@ -166,3 +169,17 @@ def sample_stream(path: str | Path, *, topic: str = "sensor/accel"
         raise RunFileError(f"{path}: the blocks disagree in rows, fs_hz or samples_per_rev")
     skip = -blocks[0].first_index % blocks[0].samples_per_rev  # start at a revolution
     return np.concatenate([b.samples for b in blocks], axis=1)[:, skip:], blocks[0].fs_hz
+
+
+def recorded_info(path: str | Path, *, topic: str = "sensor/info") -> SensorInfo | None:
+    """The last ``sensor_info`` recorded in the run (what each row of the sensor stream
+    is: names, mountings, angles), or None when the run holds none (an older recording, or
+    no sensor node answered)."""
+    info = None
+    for m in read_run(path):
+        if m.key.count("/") >= 2 and m.key.split("/", 2)[2] == topic:
+            try:
+                info = decode(m.data, SensorInfo)
+            except MessageError:
+                continue
+    return info

@@ -301,9 +301,29 @@ def open_replay(
     sensitivity = np.broadcast_to(np.asarray(1.0 if gains is None else gains, np.float64),
                                   (len(rec.channels),))
     tacho_row = _row(rec, tacho) if tracking.mode == "tacho" and tacho is not None else None
-    infos = [ChannelInfo(rec.channels[i], mounting, 0.0, rec.units[i], float(sensitivity[i]))
+    placed = _recorded_placement(source)
+    infos = [ChannelInfo(rec.channels[i], *placed.get(rec.channels[i], (mounting, 0.0)),
+                         rec.units[i], float(sensitivity[i]))
              for i in range(len(rec.channels)) if i != tacho_row]
     return ReplayNode(domain, infos, source=source, block_samples=block_samples, loop=loop)
+
+
+def _recorded_placement(source: str) -> dict[str, tuple[Mounting, float]]:
+    """Channel name → (mounting, angle in degrees) from the ``sensor/info`` a MeshGuard run
+    file recorded (empty for other sources): a replay of the report's three gear sensors is
+    fused again, as the live stream was."""
+    if not source.startswith("mcap:"):
+        return {}
+    from .run_file import RunFileError, recorded_info
+
+    try:
+        info = recorded_info(source.split(":", 1)[1])
+    except RunFileError:
+        return {}
+    if info is None:
+        return {}
+    return {name: (mount, float(angle)) for name, mount, angle in zip(
+        info.channel_names, info.channel_mountings, info.channel_angles_deg, strict=True)}
 
 
 def _already_angle_domain(rec: Recording, samples_per_rev: int) -> AngleDomain:

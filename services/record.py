@@ -2,8 +2,10 @@
 
 Read-only: it subscribes and publishes nothing. The zenoh callback only stamps the receive
 time and enqueues (bounded; an overflow is counted and written down as a gap); a writer
-thread decodes the header for the gap check and writes. SIGINT/SIGTERM stop it cleanly: the
-queue is drained, the counters go into the metadata and MCAP's summary is written.
+thread decodes the header for the gap check and writes. When a sensor stream starts (a new
+epoch on ``sensor/accel``) the recorder asks ``sensor/info`` and records the answer on its
+key, so a replay knows what each row is. SIGINT/SIGTERM stop it cleanly: the queue is
+drained, the counters go into the metadata and MCAP's summary is written.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from typing import IO
 
 import zenoh
 
-from common.bus import Inbox, ZenohBus
-from common.messages import MessageError, decode_any
+from common import keys
+from common.bus import Bus, Inbox, ZenohBus
+from common.messages import MessageError, SampleBlock, decode_any
 from common.run_file import GAPS_CHANNEL, MESSAGE_ENCODING, SUMMARY_METADATA, Gap, GapTracker
 from services import credentials_cmd
 
@@ -77,6 +80,8 @@ class RunWriter:
         self.gaps = GapTracker()
         self.counts: Counter[str] = Counter()
         self._gap_seq = 0
+        self._streams: set[int] = set()
+        self.new_streams: queue.Queue[int] = queue.Queue()  # sensor epochs to ask about
 
     def _channel(self, key: str, encoding: str) -> int:
         if key not in self._channels:
@@ -94,6 +99,9 @@ class RunWriter:
             publish, seq = msg.t_ns if msg.t_ns > 0 else log_time_ns, msg.seq
             for gap in self.gaps.observe(key, msg):
                 self.gap(log_time_ns, gap)
+            if isinstance(msg, SampleBlock) and msg.epoch not in self._streams:
+                self._streams.add(msg.epoch)
+                self.new_streams.put(msg.epoch)
         self._writer.add_message(self._channel(key, MESSAGE_ENCODING), log_time=log_time_ns,
                                  data=payload, publish_time=publish, sequence=seq % 2**32)
         self.counts["messages"] += 1
@@ -132,6 +140,18 @@ def _drain(inbox: _Stamped, writer: RunWriter, stop: threading.Event) -> None:
                                        inbox.overflow - reported))
 
 
+def _describe_streams(bus: Bus, writer: RunWriter, inbox: _Stamped) -> None:
+    """For each sensor stream that started, record the sensor node's ``sensor/info``."""
+    while not writer.new_streams.empty():
+        epoch = writer.new_streams.get_nowait()
+        replies = [r for r in bus.get(keys.SENSOR_INFO, timeout=2.0) if r.ok]
+        if not replies:
+            log.warning("sensor stream %x: no sensor/info answer; a replay will not know "
+                        "what its rows are", epoch)
+        for reply in replies:
+            inbox.items.put((time.time_ns(), reply.key, reply.payload))
+
+
 def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threading.Event,
            credentials: Path) -> int:
     """Record until ``stop``; returns the exit code."""
@@ -150,7 +170,8 @@ def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threadin
             bus.subscribe(topic, inbox)
         bus.declare_alive()
         log.info("recording %s of rig %s into %s", ",".join(topics), rig, out)
-        stop.wait()
+        while not stop.wait(POLL_S):
+            _describe_streams(bus, writer, inbox)
         done.set()
         thread.join()
         writer.finish({"queue_overflow": inbox.overflow})
