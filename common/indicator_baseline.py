@@ -90,6 +90,7 @@ __all__ = [
     "IndicatorBaseline",
     "ToothFaultSection",
     "learn_baseline",
+    "signal_indicators",
     "window_indicators",
 ]
 
@@ -268,34 +269,55 @@ def _revolutions(revolutions: ArrayLike, channels: Sequence[str]) -> FloatArray:
     return arr
 
 
-def window_indicators(window: ArrayLike, *, channels: Sequence[str], teeth: int,
-                      reference: Mapping[str, IndicatorState]) -> ChannelIndicators:
-    """Indicators of the TSA of a window of revolutions, per channel.
+def signal_indicators(revolutions: FloatArray, *, names: Sequence[str], teeth: int,
+                      reference: Mapping[str, IndicatorState] | None,
+                      running: Mapping[str, IndicatorState]
+                      ) -> tuple[dict[str, dict[str, float]], dict[str, IndicatorState]]:
+    """Condition indicators of the TSA of each signal's last revolutions.
 
     Parameters
     ----------
-    window : array_like, shape (C, K, samples_per_rev)
-        The last ``K`` revolutions of each channel (angle domain).
-    channels : sequence of str
-        Channel names, one per row.
+    revolutions : ndarray, shape (signals, K, spr)
+        The last ``K`` revolutions of every signal (angle domain).
+    names : sequence of str
+        Signal names, one per row.
     teeth : int
         Mesh order.
-    reference : mapping channel → IndicatorState
-        NA4/NB4 reference (frozen: the returned state is not kept).
+    reference : mapping signal → IndicatorState, or None
+        A baseline's NA4/NB4 reference (frozen: NA4*); None: the running history instead.
+    running : mapping signal → IndicatorState
+        The running NA4/NB4 history of each signal (used and advanced when ``reference`` is
+        None or lacks the signal).
 
     Returns
     -------
-    dict channel → dict indicator → float
-        The finite indicators only (an undefined one is left out).
+    indicators : dict signal → dict indicator → float
+        Finite values only (an undefined indicator is left out, never NaN).
+    running : dict signal → IndicatorState
+        The advanced running histories.
     """
-    arr = _revolutions(window, channels)
-    out: ChannelIndicators = {}
-    for row, channel in enumerate(channels):
-        values, _ = condition_indicators(arr[row].mean(axis=0), teeth=teeth,
-                                         samples_per_rev=arr.shape[2],
-                                         state=reference.get(channel, IndicatorState()))
-        out[channel] = {k: v for k, v in values.items() if math.isfinite(v)}
-    return out
+    spr = revolutions.shape[2]
+    values: dict[str, dict[str, float]] = {}
+    advanced = dict(running)
+    for row, name in enumerate(names):
+        tsa = revolutions[row].mean(axis=0)
+        frozen = None if reference is None else reference.get(name)
+        state = frozen if frozen is not None else advanced.get(name, IndicatorState())
+        found, after = condition_indicators(tsa, teeth=teeth, samples_per_rev=spr, state=state)
+        if frozen is None:
+            advanced[name] = after
+        values[name] = {k: v for k, v in found.items() if math.isfinite(v)}
+    return values, advanced
+
+
+def window_indicators(window: ArrayLike, *, channels: Sequence[str], teeth: int,
+                      reference: Mapping[str, IndicatorState]) -> ChannelIndicators:
+    """Indicators of the TSA of a window of revolutions, per channel: those of
+    :func:`signal_indicators` with the NA4/NB4 ``reference`` frozen (a channel it lacks
+    starts a history of its own, not kept). ``window`` is (C, K, samples_per_rev)."""
+    values, _ = signal_indicators(_revolutions(window, channels), names=channels, teeth=teeth,
+                                  reference=reference, running={})
+    return values
 
 
 def learn_baseline(revolutions: ArrayLike, *, channels: Sequence[str], teeth: int,

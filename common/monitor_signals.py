@@ -13,8 +13,9 @@ the stream has it, else every channel. The *primary* signal -- the one the tooth
 detector and the TFD images run on -- is ``fused`` when it is analysed, else the first one
 named.
 
-:func:`signal_indicators` computes every signal's condition indicators on the
-time-synchronous average (TSA) of its last ``K`` revolutions; :func:`metric_values` names
+:func:`common.indicator_baseline.signal_indicators` computes every signal's condition
+indicators on the time-synchronous average (TSA) of its last ``K`` revolutions;
+:func:`metric_values` names
 them for ``monitor/metrics``: ``<indicator>@<signal>`` for every signal, and the primary's
 under the plain indicator names too (what a one-signal dashboard draws). :func:`audible`
 keeps the signals loud enough for their indicators to be judged.
@@ -24,14 +25,12 @@ Pure: no bus, no clock.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .gear_metrics import IndicatorState, condition_indicators
 from .indicator_baseline import Baseline
 from .sensor_layout import LayoutError, SensorLayout
 from .sensors import mesh_acceleration
@@ -98,47 +97,6 @@ def plan_signals(layout: SensorLayout, configured: Sequence[str] = ()) -> Signal
     rows = tuple(fusion if name == FUSED and fusion is not None else (layout.row(name),)
                  for name in names)
     return SignalPlan(tuple(names), rows)
-
-
-def signal_indicators(revolutions: FloatArray, *, names: Sequence[str], teeth: int,
-                      reference: Mapping[str, IndicatorState] | None,
-                      running: Mapping[str, IndicatorState]
-                      ) -> tuple[dict[str, dict[str, float]], dict[str, IndicatorState]]:
-    """Condition indicators of the TSA of each signal's last revolutions.
-
-    Parameters
-    ----------
-    revolutions : ndarray, shape (signals, K, spr)
-        The last ``K`` revolutions of every signal (angle domain).
-    names : sequence of str
-        Signal names, one per row.
-    teeth : int
-        Mesh order.
-    reference : mapping signal → IndicatorState, or None
-        A baseline's NA4/NB4 reference (frozen: NA4*); None: the running history instead.
-    running : mapping signal → IndicatorState
-        The running NA4/NB4 history of each signal (used and advanced when ``reference`` is
-        None or lacks the signal).
-
-    Returns
-    -------
-    indicators : dict signal → dict indicator → float
-        Finite values only (an undefined indicator is left out, never NaN).
-    running : dict signal → IndicatorState
-        The advanced running histories.
-    """
-    spr = revolutions.shape[2]
-    values: dict[str, dict[str, float]] = {}
-    advanced = dict(running)
-    for row, name in enumerate(names):
-        tsa = revolutions[row].mean(axis=0)
-        frozen = None if reference is None else reference.get(name)
-        state = frozen if frozen is not None else advanced.get(name, IndicatorState())
-        found, after = condition_indicators(tsa, teeth=teeth, samples_per_rev=spr, state=state)
-        if frozen is None:
-            advanced[name] = after
-        values[name] = {k: v for k, v in found.items() if math.isfinite(v)}
-    return values, advanced
 
 
 def audible(indicators: Mapping[str, Mapping[str, float]], baseline: Baseline, *,

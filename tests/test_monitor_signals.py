@@ -60,7 +60,7 @@ def test_extract_fuses_and_picks_rows() -> None:
 def test_indicators_per_signal_running_then_frozen() -> None:
     revs = gear_revolutions(2 * K, seed=3)
     first = revs[:, :K]
-    values, running = ms.signal_indicators(first, names=CH, teeth=TEETH, reference=None,
+    values, running = ib.signal_indicators(first, names=CH, teeth=TEETH, reference=None,
                                            running={})
     for row, name in enumerate(CH):
         expected, state = condition_indicators(first[row].mean(axis=0), teeth=TEETH,
@@ -68,7 +68,7 @@ def test_indicators_per_signal_running_then_frozen() -> None:
         assert values[name] == {k: v for k, v in expected.items() if np.isfinite(v)}
         assert running[name] == state
     frozen = {"a1": IndicatorState()}
-    _, after = ms.signal_indicators(first, names=CH, teeth=TEETH, reference=frozen,
+    _, after = ib.signal_indicators(first, names=CH, teeth=TEETH, reference=frozen,
                                     running=running)
     assert after["a1"] == running["a1"]  # a frozen reference does not advance a1's history
     assert after["a2"] != running["a2"]  # a2 has none in the reference: its own runs on

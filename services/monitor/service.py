@@ -74,7 +74,6 @@ from common.monitor_signals import (
     audible,
     metric_values,
     plan_signals,
-    signal_indicators,
 )
 from common.monitoring import (
     RevolutionAnalysis,
@@ -405,7 +404,7 @@ class MonitorNode:
         if len(self.history) < k:
             return {}
         judge = self.judge
-        indicators, self.running = signal_indicators(
+        indicators, self.running = ib.signal_indicators(
             np.stack(list(self.history)[-k:], axis=1), names=self.plan.names,
             teeth=self.cfg.gear.teeth, reference=None if judge is None
             else judge.baseline.reference, running=self.running)
