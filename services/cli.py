@@ -177,13 +177,14 @@ def _add_up(sub: Subparsers) -> None:
     up = sub.add_parser(
         "up", help="start a router and every service as child processes",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=UP_EXAMPLES,
-        description="Start a zenoh router and, per rig, a sensor node (the simulated plant, "
-                    "or with --source the DAQ bridge), the allocator, the controller and the "
-                    "monitor, plus one web dashboard and one Prometheus exporter, as separate "
-                    "processes on loopback; print a line per service when it is up (with the "
-                    "web URLs); stop when the sensor nodes are done (after --revs, or at the "
-                    "end of --source) and the others have drained, or on Ctrl-C/SIGTERM "
-                    "(exit 0).")
+        description="Start a zenoh router and, per rig, a sensor node (the simulated plant,\n"
+                    "or with --source the DAQ bridge), the allocator, the controller and the\n"
+                    "monitor, plus one web dashboard and one Prometheus exporter, as separate\n"
+                    "processes on loopback. Prints a line per service when it is up (with the\n"
+                    "web URLs); stops when the sensor nodes are done (after --revs, or at the\n"
+                    "end of --source) and the others have drained, or on Ctrl-C/SIGTERM\n"
+                    "(exit 0). A taken port, bad options or a child refusing its\n"
+                    "configuration: one line, exit 2.")
     _common(up)
     _model_options(up)
     _control_options(up, flag="--control")
