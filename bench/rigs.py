@@ -142,13 +142,15 @@ class Result:
                       and self.monitor_lag_revs <= max_lag)
 
 
-def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: float) -> Result:
+def run_rigs(n: int, duration_s: float, speed: float, work: Path, warmup_s: float,
+             block_samples: int) -> Result:
     """One ``meshguard up --rigs n``: ``warmup_s`` once every service is up (imports, the
     monitor's first windows, the baseline), then ``duration_s`` measured."""
     endpoint = f"tcp/127.0.0.1:{procs.free_port()}"
     creds = work / f"creds-{n}"
     cfg = work / f"rigs-{n}.toml"
-    cfg.write_text(f'[monitor]\ndata_dir = "{work / f"data-{n}"}"\n')
+    cfg.write_text(f'[monitor]\ndata_dir = "{work / f"data-{n}"}"\n'
+                   f'[plant]\nblock_samples = {block_samples}\n')
     up = procs.start(["up", "--router", endpoint, "--config", str(cfg), "--credentials",
                       str(creds), "--rigs", str(n), "--speed", str(speed), "--scenario",
                       "cracked", "--fault-onset-rev", "100", "--control", "adaptive",
@@ -231,17 +233,22 @@ def main() -> None:
     parser.add_argument("--speed", type=float, default=1.0, help="× real time (1)")
     parser.add_argument("--warmup-s", type=float, default=30.0,
                         help="not measured, once every service is up (30)")
+    parser.add_argument("--block-samples", type=int, default=64,
+                        help="samples per sensor block (plant.block_samples, 64): the "
+                             "services' cost is mostly per block")
     parser.add_argument("--max-lag", type=int, default=20,
                         help="monitor lag (revolutions) still counted as keeping up (20)")
     parser.add_argument("--all", action="store_true", help="go on past the first failure")
     parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = parser.parse_args()
-    print(header(f"meshguard up --rigs N, {args.duration_s:g} s each at {args.speed:g}×"))
+    print(header(f"meshguard up --rigs N, {args.duration_s:g} s each at {args.speed:g}×, "
+                 f"blocks of {args.block_samples}"))
     work = Path(tempfile.mkdtemp(prefix="meshguard-rigs-"))
     results = []
     try:
         for n in (int(v) for v in args.rigs.split(",")):
-            result = run_rigs(n, args.duration_s, args.speed, work, args.warmup_s)
+            result = run_rigs(n, args.duration_s, args.speed, work, args.warmup_s,
+                              args.block_samples)
             result.judge(args.max_lag)
             results.append(result)
             print(f"  N = {n}: {json.dumps(dataclasses.asdict(result))}", flush=True)
