@@ -242,21 +242,26 @@ def test_page_heap_stays_bounded_over_60_s_at_10x(
                 if isinstance(m, ControllerState)]
         return max([bus_rev, *revs])
 
+    def lag() -> tuple[int, str]:
+        """Revolutions between the bus and the page now, and the page's status line."""
+        nonlocal bus_rev
+        bus_rev = bus()
+        status = page(browser)
+        assert bus_rev >= 0 and status is not None
+        return bus_rev - int(status["last_rev"]), str(status["status"])
+
     before = heap()
     t0 = time.monotonic()
-    samples = []
+    samples, lags = [], []
     while time.monotonic() - t0 < 60.0:
         time.sleep(5.0)  # the measurement's sampling period, not a synchronisation
+        # the lag before the forced GC: a full collection (the test's own) stalls the page
+        lags.append(lag())
         samples.append(heap())
-        bus_rev = bus()
     after = heap()
     print(f"JS heap {before / 1e6:.1f} MB → {after / 1e6:.1f} MB after 60 s at 10× "
           f"(samples {[round(s / 1e6, 1) for s in samples]})")
+    print(f"page behind the bus by {[n for n, _ in lags]} revolutions; {lags[-1][1]}")
     assert after <= 1.5 * before
-
-    bus_rev = bus()
-    status = page(browser)
-    assert bus_rev >= 0 and status is not None
-    shown_rev = int(status["last_rev"])
-    print(f"page at revolution {shown_rev}, bus at {bus_rev}: {status['status']}")
-    assert bus_rev - shown_rev <= 300  # 3 s at 10 ×: it drops what it cannot draw
+    # 3 s at 10 ×, every time: it drops what it cannot draw instead of falling behind
+    assert max(n for n, _ in lags) <= 300

@@ -258,16 +258,16 @@ class DashboardDoc:
                                 f"dropped {counters.dropped} frames")
             return
         self._status(view, counters)
-        # a few plots per redraw, in turn: each plot drawn costs the page far more than its
-        # data (the first redraws, before the page acknowledges any, draw everything)
-        turn = self._redraws % 4 if self._acked else None
+        # the live trace (and the clock, the page's newest revolution) every redraw, the
+        # other plots in turn: each plot drawn costs the page far more than its data (the
+        # first redraws, before the page acknowledges any, draw everything)
+        self._trace(view)
+        turn = self._redraws % 3 if self._acked else None
         if turn in (None, 0):
-            self._trace(view)
-        if turn in (None, 1):
             self._images(view)
-        if turn in (None, 2):
+        if turn in (None, 1):
             self._control(view)
-        if turn in (None, 3):
+        if turn in (None, 2):
             self._drive(view)
             self._indicator(view)
         self._alerts(view)
