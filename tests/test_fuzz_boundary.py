@@ -287,6 +287,14 @@ def test_hostile_messages_are_counted_and_move_nothing(system: System) -> None:
     drives = system.observer.drives[drives_before:]
     assert len(drives) > 10, "the closed loop stopped"
     assert all(np.abs(d.forces).max() == 0.0 for d in system.observer.drives)
-    assert not system.observer.alerts, [a[:200] for a in system.observer.alerts]
+    # no alarm of any kind; the one alert a flood may truthfully cause is sensor_gap: the
+    # sensor stream's DROP QoS lets zenoh shed real blocks under it (seq gaps the monitor
+    # counts), never a fault, a control alarm or a forged alert
+    alerts = [decode(a, Alert) for a in system.observer.alerts]
+    assert {a.kind for a in alerts} <= {"sensor_gap"}, [a.message for a in alerts]
+    def lost(h: Health) -> float:
+        return h.counters["gaps"] + h.counters["incomplete_revs"]
+    assert not alerts or lost(after["monitor"]) > lost(before["monitor"]), \
+        "a sensor_gap alert without a loss counted during the fuzz"
     print("rejected by reason:", {s: {k: int(v) for k, v in after[s].counters.items()
                                       if k.startswith("rejected/")} for s in SERVICES})
