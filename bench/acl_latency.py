@@ -31,8 +31,8 @@ import zenoh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from common import credentials  # noqa: E402
-from common.zenoh_config import client_config, router_config  # noqa: E402
+from meshguard.common.transport import credentials  # noqa: E402
+from meshguard.common.transport.zenoh_config import client_config, router_config  # noqa: E402
 
 KEY = "meshguard/bench/actuator/drive"
 POLICY = ROOT / "deploy" / "router.json5"

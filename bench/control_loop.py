@@ -4,7 +4,8 @@ and the machine's own stalls beside them.
 Run: .venv/bin/python bench/control_loop.py [--revs N] [--rpm 600 6000] [--quick]
 (the in-process per-revolution work is ``bench/control_micro.py``)
 
-Real processes on loopback (``services.procs``): ``meshguard router``, then ``run allocator``,
+Real processes on loopback (``meshguard.services.procs``): ``meshguard router``, then ``run
+allocator``,
 ``run controller --mode adaptive`` and ``run plant --speed 1`` (paced), all with one TOML
 ``--config``. This process subscribes to ``sensor/accel``, ``control/command``,
 ``actuator/drive`` and ``control/state``; its callbacks only stamp the arrival and keep the
@@ -43,9 +44,9 @@ from loop_report import BusResult, bus_section, dump
 from report import header
 from stall_probe import StallStats, ThreadStallProbe
 
-from common import credentials
-from common.config import load as load_config
-from services import procs
+from meshguard.common.config import load as load_config
+from meshguard.common.transport import credentials
+from meshguard.services import procs
 
 RIG = "bench"
 NAN = float("nan")

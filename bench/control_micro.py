@@ -29,12 +29,12 @@ from latency import summarize
 from report import header, table
 from stall_probe import ProcessStallProbe
 
-from common import harmonic_control as hc
-from common import sensors
-from common.bus import Inbox, NumberedPublisher, Received
-from common.config import Config, override
-from common.messages import ControlCommand, SampleBlock
-from common.revolution import AssemblerState, Revolution, feed
+from meshguard.common.config import Config, override
+from meshguard.common.control import harmonic_control as hc
+from meshguard.common.dsp.revolution import AssemblerState, Revolution, feed
+from meshguard.common.model import sensors
+from meshguard.common.transport.bus import Inbox, NumberedPublisher, Received
+from meshguard.common.wire.messages import ControlCommand, SampleBlock
 
 RIG = "bench"
 
@@ -74,7 +74,8 @@ class _NullPut:
 
 
 class _NullBus:
-    """Enough of :class:`common.bus.Bus` for ``ControllerNode``: publishers encode, nothing
+    """Enough of :class:`meshguard.common.transport.bus.Bus` for ``ControllerNode``: publishers
+    encode, nothing
     is sent."""
 
     rig = RIG
@@ -101,8 +102,8 @@ class Loop:
 
 def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
     """Part 1; returns the printed section."""
-    from services.allocator.service import AllocatorNode
-    from services.controller.service import ControllerNode
+    from meshguard.services.allocator.service import AllocatorNode
+    from meshguard.services.controller.service import ControllerNode
 
     cfg = override(Config(), rig=RIG)
     g, c = cfg.gear, cfg.controller

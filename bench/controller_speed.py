@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.harmonic_control import HarmonicController, revolution_coefficients
+from meshguard.common.control.harmonic_control import HarmonicController, revolution_coefficients
 
 SPR = 512
 ORDERS = (16, 32, 48)

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import soundfile
 
-from common.order_tracking import order_track
-from common.recordings import read_recording
+from meshguard.common.dsp.order_tracking import order_track
+from meshguard.common.sources.recordings import read_recording
 
 FS = 51_200.0
 SPR = 512

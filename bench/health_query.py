@@ -16,10 +16,11 @@ from pathlib import Path
 
 import zenoh
 
-from common import credentials, keys
-from common.bus import Inbox, ZenohBus
-from services.procs import free_port
-from services.router import DEFAULT_POLICY
+from meshguard.common.transport import credentials
+from meshguard.common.transport.bus import Inbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.services.procs import free_port
+from meshguard.services.router import DEFAULT_POLICY
 
 
 def main() -> None:

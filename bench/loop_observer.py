@@ -10,8 +10,8 @@ from collections.abc import Callable
 import zenoh
 from latency import Stamps
 
-from common import keys
-from common.messages import (
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     AllocatorState,
     ControlCommand,
@@ -27,7 +27,8 @@ from common.messages import (
 class Observer:
     """Subscriptions of the bench session. During the run the callbacks only stamp the
     arrival time and keep the raw payload (so that this process loads the machine as little
-    as possible); :meth:`finish` decodes everything with ``common.messages`` and files it by
+    as possible); :meth:`finish` decodes everything with ``meshguard.common.wire.messages`` and
+    files it by
     revolution."""
 
     KINDS = ("accel", "command", "drive", "state")

@@ -3,7 +3,7 @@ three sensors, or 1, 4 or 16 housing channels (every channel analysed, the first
 
 Run: .venv/bin/python bench/monitor_channels.py [--revs 100]
 
-The whole wiring of ``services.monitor.service.MonitorNode`` on an in-memory bus (block
+The whole wiring of ``meshguard.services.monitor.service.MonitorNode`` on an in-memory bus (block
 decoding and assembly, fusion, the primary's analysis and tooth-fault policy, every signal's
 indicators on a TSA of ``monitor.tsa_revs`` revolutions judged against the baseline learned in
 the run, metrics and -- every ``tfd_every_revs`` -- TFD frames encoded and delivered), timed in
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import keys
-from common.bus import MemoryNetwork, MemoryQuery, QueryInbox
-from common.config import Config, override
-from common.messages import SampleBlock, SensorInfo, tangential_channels
-from services.monitor.service import MonitorNode
+from meshguard.common.config import Config, override
+from meshguard.common.transport.bus import MemoryNetwork, MemoryQuery, QueryInbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import SampleBlock, SensorInfo, tangential_channels
+from meshguard.services.monitor.service import MonitorNode
 
 SPR = 512
 CASES = {"fused (3 tangential rows)": 3, "1 housing channel": 1, "4 housing channels": 4,

@@ -18,12 +18,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common import gear_metrics, sensors
-from common.config import Config, override
-from common.messages import Metrics, TfdFrame
-from common.monitoring import analyse_revolution, image_db
-from common.plant_config import gear_plant
-from services.monitor.service import analysis_options
+from meshguard.common.config import Config, override
+from meshguard.common.dsp import gear_metrics
+from meshguard.common.model import sensors
+from meshguard.common.monitoring.analysis import analyse_revolution, image_db
+from meshguard.common.sources.plant_config import gear_plant
+from meshguard.common.wire.messages import Metrics, TfdFrame
+from meshguard.services.monitor.service import analysis_options
 
 
 def median_s(fn: Callable[[], object], repeats: int) -> float:

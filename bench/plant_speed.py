@@ -15,11 +15,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common import stiffness
-from common.config import Config, override
-from common.plant_config import gear_plant
-from common.rk4 import BlockOperator, MeshParameters, RevolutionMaps
-from common.rk4_reference import rk4_reference
+from meshguard.common.config import Config, override
+from meshguard.common.model import stiffness
+from meshguard.common.model.rk4 import BlockOperator, MeshParameters, RevolutionMaps
+from meshguard.common.model.rk4_reference import rk4_reference
+from meshguard.common.sources.plant_config import gear_plant
 
 
 def median_rate(fn: Callable[[], int], repeats: int) -> float:

@@ -55,9 +55,9 @@ sys.path.insert(0, str(ROOT))
 from report import header, table  # noqa: E402
 from stall_probe import ThreadStallProbe  # noqa: E402
 
-from common import keys  # noqa: E402
-from common.credentials import open_session_as  # noqa: E402
-from common.messages import (  # noqa: E402
+from meshguard.common.transport.credentials import open_session_as  # noqa: E402
+from meshguard.common.wire import keys  # noqa: E402
+from meshguard.common.wire.messages import (  # noqa: E402
     ControllerState,
     MessageError,
     Metrics,
@@ -66,7 +66,7 @@ from common.messages import (  # noqa: E402
     decode,
     decode_any,
 )
-from services import procs  # noqa: E402
+from meshguard.services import procs  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 1e6

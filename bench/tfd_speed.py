@@ -1,4 +1,5 @@
-"""Speed and agreement of common.tfd against tftb's Python port, plus the monitor workload.
+"""Speed and agreement of meshguard.common.dsp.tfd against tftb's Python port, plus the monitor
+workload.
 
 Run from the repository root: ``.venv/bin/python bench/tfd_speed.py`` (needs the ``bench``
 extra, ``tftb==0.2.0``). Both implementations get identical analytic inputs (two tones and
@@ -29,8 +30,8 @@ from tftb.processing import (
     smoothed_pseudo_wigner_ville,
 )
 
-from common import tfd
-from common.tfd import choi_williams, pwvd, spwvd, swt, wvd
+from meshguard.common.dsp import tfd
+from meshguard.common.dsp.tfd import choi_williams, pwvd, spwvd, swt, wvd
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
@@ -140,7 +141,7 @@ def fft_floor(n: int, repeats: int, budget: float) -> tuple[str, float]:
     blocks = tfd._column_blocks(n, n)
     block = half[: blocks[0][1]]
 
-    def ours_fft(workers: int) -> None:  # blocked, as common.tfd does it
+    def ours_fft(workers: int) -> None:  # blocked, as meshguard.common.dsp.tfd does it
         def one(_: tuple[int, int]) -> None:
             sp_fft.irfft(block, n=n, axis=-1)
 
@@ -319,7 +320,8 @@ def tftb_defects() -> list[str]:
         "h[Lh-l+2], not h[Lh-l].",
         f"  Check (N=64): tfrspwv with exactly these index errors reproduces tftb to "
         f"{model_diff:.1e};",
-        f"  common.tfd.spwvd matches the direct tfrspwv-convention sum to {ours_diff:.1e}.",
+        f"  meshguard.common.dsp.tfd.spwvd matches the direct tfrspwv-convention sum to "
+        f"{ours_diff:.1e}.",
         "  Its default timestamps are also 0-based while it indexes 1-based (pass 1..N).",
         "Other tftb 0.2.0 defects: WignerVilleDistribution raises IndexError for "
         "n_fbins <= N-2 (its",

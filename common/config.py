@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .indicator_baseline import MIN_LEARNING_TSAS
-from .stiffness import SCENARIOS
+from meshguard.common.model.stiffness import SCENARIOS
+from meshguard.common.monitoring.indicator_baseline import MIN_LEARNING_TSAS
 
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
 
@@ -193,7 +193,7 @@ class MonitorConfig:
 @dataclass(frozen=True)
 class DaqConfig:
     """The live DAQ sources (``nidaqmx:DEVICE``, ``sounddevice:DEVICE``): input range, the
-    drive outputs and their watchdog (common/live_daq.py)."""
+    drive outputs and their watchdog (common/sources/live_daq.py)."""
 
     ai_max_v: float = _num(10.0, 0.01, 100.0, "nidaqmx: analog-input range ± this")
     ao_channels: str = field(default="ao0:2", metadata={

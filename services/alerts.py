@@ -9,12 +9,12 @@ import threading
 from pathlib import Path
 from typing import TextIO
 
-from common import keys
-from common.bus import Inbox
-from common.connect import WAIT_S
-from common.credentials import open_session_as
-from common.messages import SEVERITY_RANK, Alert, MessageError, decode
-from services.echo import to_json
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.transport.connect import WAIT_S
+from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import SEVERITY_RANK, Alert, MessageError, decode
+from meshguard.services.echo import to_json
 
 log = logging.getLogger("meshguard.alerts")
 

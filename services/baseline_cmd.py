@@ -1,7 +1,8 @@
 """``meshguard baseline learn``: learn an indicator baseline offline from a recording.
 
 The source is opened with the daq options (common/daq_options.py: the same as ``run daq``),
-brought to the angle domain, and :func:`common.indicator_baseline.learn_baseline` learns the
+brought to the angle domain, and
+:func:`meshguard.common.monitoring.indicator_baseline.learn_baseline` learns the
 robust location and scale of every indicator of every channel and the NA4/NB4 reference
 state; the result is the JSON file ``monitor.baseline_file`` names. An existing file is
 never replaced without ``--force``.
@@ -13,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.daq_options import add_daq_options, replay_from_args
+from meshguard.services.daq_options import add_daq_options, replay_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,8 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from common import config as config_mod
-    from common.indicator_baseline import learn_baseline
+    from meshguard.common import config as config_mod
+    from meshguard.common.monitoring.indicator_baseline import learn_baseline
 
     out = Path(args.out)
     try:

@@ -28,11 +28,24 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeAlias
 
-from common import config as config_mod
-from common.config import SCENARIOS, Config, ConfigError
-from common.connect import EndpointError, RouterUnavailable, endpoint, positive_seconds
-from services import baseline_cmd, credentials_cmd, export, figures, notify, record, router
-from services.daq_options import add_daq_options, daq_argv
+from meshguard.common import config as config_mod
+from meshguard.common.config import SCENARIOS, Config, ConfigError
+from meshguard.common.transport.connect import (
+    EndpointError,
+    RouterUnavailable,
+    endpoint,
+    positive_seconds,
+)
+from meshguard.services import (
+    baseline_cmd,
+    credentials_cmd,
+    export,
+    figures,
+    notify,
+    record,
+    router,
+)
+from meshguard.services.daq_options import add_daq_options, daq_argv
 
 EXAMPLES = """\
 examples:
@@ -288,7 +301,7 @@ def _config_and_rig_selector(args: argparse.Namespace, *, default: str | None
                              ) -> tuple[Config, str]:
     """The config, and the rig a listening command selects: ``--rig`` (an id or ``*``), else
     ``default``, else the config's rig."""
-    from common import keys
+    from meshguard.common.wire import keys
 
     cfg = load_config(argparse.Namespace(**{**vars(args), "rig": None}))
     rig = args.rig or default or cfg.rig
@@ -302,8 +315,8 @@ def _config_and_rig_selector(args: argparse.Namespace, *, default: str | None
 def cmd_sim(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from common.plant_config import simulate_config
-    from common.simulation import summary
+    from meshguard.common.model.simulation import summary
+    from meshguard.common.sources.plant_config import simulate_config
 
     cfg = load_config(args)
     if args.revs < 1:
@@ -333,16 +346,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _with_stop(fn: Callable[[Any], int]) -> int:
-    from services.runtime import graceful_stop
+    from meshguard.services.runtime import graceful_stop
 
     with graceful_stop() as stop:
         return fn(stop)
 
 
 def run_plant(args: argparse.Namespace) -> int:
-    from services.plant.service import PlantOptions
-    from services.plant.service import run as run_service
-    from services.runtime import serve, setup_logging
+    from meshguard.services.plant.service import PlantOptions
+    from meshguard.services.plant.service import run as run_service
+    from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
     if args.revs is not None and args.revs < 1:
@@ -357,11 +370,11 @@ def run_plant(args: argparse.Namespace) -> int:
 
 
 def run_daq(args: argparse.Namespace) -> int:
-    from common.live_daq import is_live_source
-    from services.daq.service import check_rows
-    from services.daq.service import run as run_service
-    from services.daq_options import live_from_args, replay_from_args
-    from services.runtime import serve, setup_logging
+    from meshguard.common.sources.live_daq import is_live_source
+    from meshguard.services.daq.service import check_rows
+    from meshguard.services.daq.service import run as run_service
+    from meshguard.services.daq_options import live_from_args, replay_from_args
+    from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
     live = is_live_source(args.source)
@@ -382,20 +395,20 @@ def run_daq(args: argparse.Namespace) -> int:
 
 
 def run_allocator(args: argparse.Namespace) -> int:
-    from services.allocator.service import run as run_service
+    from meshguard.services.allocator.service import run as run_service
 
     return _run_service("allocator", run_service, args)
 
 
 def run_controller(args: argparse.Namespace) -> int:
-    from services.controller.service import run as run_service
+    from meshguard.services.controller.service import run as run_service
 
     return _run_service("controller", run_service, args)
 
 
 def run_monitor(args: argparse.Namespace) -> int:
-    from services.monitor.service import check_baseline_file
-    from services.monitor.service import run as run_service
+    from meshguard.services.monitor.service import check_baseline_file
+    from meshguard.services.monitor.service import run as run_service
 
     check_baseline_file(load_config(args))  # a bad file: exit 2 before waiting for a router
     return _run_service("monitor", functools.partial(
@@ -404,7 +417,7 @@ def run_monitor(args: argparse.Namespace) -> int:
 
 def _run_service(name: str, run_service: Callable[[Config, Any, Path], int],
                  args: argparse.Namespace) -> int:
-    from services.runtime import serve, setup_logging
+    from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
     creds = credentials_cmd.directory(args)
@@ -417,7 +430,7 @@ def run_web(args: argparse.Namespace) -> int:
     """``meshguard run dashboard|exporter``: a read-only web service of every rig."""
     import importlib
 
-    from services.runtime import serve, setup_logging
+    from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
     if args.port is not None:
@@ -434,7 +447,7 @@ RUN_SERVICE: dict[str, Handler] = {
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
-    from services import echo
+    from meshguard.services import echo
 
     cfg, rig = _config_and_rig_selector(args, default=None)
     if args.count is not None and args.count < 1:
@@ -462,8 +475,8 @@ PLANT_FLAGS = {"scenario": "--scenario", "fault_onset_rev": "--fault-onset-rev",
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from services import up
-    from services.runtime import setup_logging
+    from meshguard.services import up
+    from meshguard.services.runtime import setup_logging
 
     cfg = load_config(args)
     if args.revs is not None and args.revs < 1:
@@ -508,11 +521,11 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     import time
 
-    from common import health
-    from services import up
+    from meshguard.common.wire import health
+    from meshguard.services import up
 
     cfg, rig = _config_and_rig_selector(args, default="*")
-    from services.runtime import graceful_stop
+    from meshguard.services.runtime import graceful_stop
 
     with graceful_stop() as stop:
         found = up.status(cfg.bus.router_endpoint, rig, timeout_s=args.timeout,
@@ -527,7 +540,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_alerts(args: argparse.Namespace) -> int:
-    from services import alerts
+    from meshguard.services import alerts
 
     cfg, rig = _config_and_rig_selector(args, default=None)
     if args.history:

@@ -1,5 +1,5 @@
 """``meshguard credentials``: make the credential directory the router and every service read
-their identity from (common/credentials.py), and the ``--credentials DIR`` option of the
+their identity from (common/transport/credentials.py), and the ``--credentials DIR`` option of the
 commands that connect to the router."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from common import credentials
-from common.config import ConfigError
+from meshguard.common.config import ConfigError
+from meshguard.common.transport import credentials
 
 DESCRIPTION = """\
 Make a fresh credential set in DIR (mode 0700, files 0600): a random password for each

@@ -1,6 +1,6 @@
 """The "daq options": one set of command-line options for every command that reads a source
 (``meshguard run daq``, ``meshguard up --source``, ``meshguard baseline learn``), and their
-translation into :func:`common.sensor_node.open_replay`'s arguments.
+translation into :func:`meshguard.common.sources.sensor_node.open_replay`'s arguments.
 
 :func:`add_daq_options` adds them to a parser; :func:`replay_from_args` opens the replay,
 :func:`live_from_args` a live source (``nidaqmx:DEVICE``, ``sounddevice:DEVICE``: its
@@ -15,13 +15,13 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from common.config import Config
-from common.recordings import OptionError, parse_channels
+from meshguard.common.config import Config
+from meshguard.common.sources.recordings import OptionError, parse_channels
 
 if TYPE_CHECKING:  # the sensor node pulls in scipy: not at parser-building time
-    from common.live_daq import LiveSource
-    from common.live_node import LiveDriver, LiveNode
-    from common.sensor_node import ReplayNode
+    from meshguard.common.sources.live_daq import LiveSource
+    from meshguard.common.sources.live_node import LiveDriver, LiveNode
+    from meshguard.common.sources.sensor_node import ReplayNode
 
 __all__ = ["DAQ_FLAGS", "add_daq_options", "daq_argv", "live_from_args", "replay_from_args"]
 
@@ -96,7 +96,7 @@ def _scale(text: str | None) -> float | list[float] | None:
 def replay_from_args(args: argparse.Namespace, cfg: Config) -> ReplayNode:
     """Open ``args.source`` with the daq options (``RecordingError``/``OrderTrackingError``,
     both ``ValueError``, with one line)."""
-    from common.sensor_node import Tracking, open_replay
+    from meshguard.common.sources.sensor_node import Tracking, open_replay
 
     if args.pulses_per_rev < 1:
         raise OptionError(f"--pulses-per-rev {args.pulses_per_rev}: must be ≥ 1")
@@ -130,19 +130,20 @@ def _speed_range(args: argparse.Namespace, cfg: Config) -> tuple[float | None, f
 def live_from_args(args: argparse.Namespace, cfg: Config, *,
                    driver: LiveDriver | None = None) -> LiveNode:
     """Open the live source ``args.source`` (``nidaqmx:DEVICE`` or ``sounddevice:DEVICE``)
-    as a :class:`~common.live_node.LiveNode` with the daq options and the config's ``daq``
+    as a :class:`~meshguard.common.sources.live_node.LiveNode` with the daq options and the
+    config's ``daq``
     and ``allocator.max_force_n``. ``driver`` replaces the device (a test's fake: the
     wiring below it is the same). One-line ``ValueError``s: ``LiveSourceError``
     (``MissingExtraError``, ``DeviceUnavailableError``), ``OptionError``,
     ``OrderTrackingError``."""
-    from common.live_daq import (
+    from meshguard.common.dsp.order_stream import OrderStream
+    from meshguard.common.sources.live_daq import (
         DriveScaling,
         DriveWatchdog,
         nidaqmx_channels,
         parse_live_source,
     )
-    from common.live_node import LiveNode
-    from common.order_stream import OrderStream
+    from meshguard.common.sources.live_node import LiveNode
 
     spec = parse_live_source(args.source)
     for flag, value in (("--loop", getattr(args, "loop", False)), ("--start-s", args.start_s),
@@ -210,8 +211,8 @@ def _open_driver(spec: LiveSource, names: tuple[str, ...] | None, fs_hz: float |
                  cfg: Config) -> LiveDriver:
     """The device of ``spec``: its package imported now (one line naming the extra when it
     is missing), then opened (one line naming the device and what was found)."""
-    from common.live_daq import nidaqmx_channels
-    from services.daq.drivers import NidaqmxDriver, SoundDriver, import_extra
+    from meshguard.common.sources.live_daq import nidaqmx_channels
+    from meshguard.services.daq.drivers import NidaqmxDriver, SoundDriver, import_extra
 
     module = import_extra(spec)
     if spec.scheme == "sounddevice":

@@ -13,11 +13,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from common import keys
-from common.bus import Inbox
-from common.connect import WAIT_S
-from common.credentials import open_session_as
-from common.messages import Message, MessageError, decode_any
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.transport.connect import WAIT_S
+from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Message, MessageError, decode_any
 
 log = logging.getLogger("meshguard.echo")
 SMALL_ARRAY = 64  # arrays up to this size (per-order data, say) are printed in full
@@ -56,7 +56,8 @@ def run(endpoint: str, key: str, rig: str, *, count: int | None, timeout: float 
     viewer identity of the credential directory ``credentials``.
 
     Exit code 0, or 1 when the timeout ends it before ``count`` messages. Waits for the router
-    up to ``timeout`` s (else ``WAIT_S``): :class:`~common.connect.RouterUnavailable`.
+    up to ``timeout`` s (else ``WAIT_S``):
+    :class:`~meshguard.common.transport.connect.RouterUnavailable`.
     """
     selector = key_for(key, rig)
     inbox = Inbox("echo")

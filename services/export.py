@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from common.messages import Message, MessageError, SampleBlock, decode_any
-from common.run_file import GAPS_CHANNEL, RunFileError, RunMessage, read_run
+from meshguard.common.wire.messages import Message, MessageError, SampleBlock, decode_any
+from meshguard.common.wire.run_file import GAPS_CHANNEL, RunFileError, RunMessage, read_run
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,6 +1,7 @@
 """``meshguard figures --out DIR``: the report's figures as PNGs, with their numbers.
 
-The data and the numbers come from :mod:`common.report_figures`; this module only draws them
+The data and the numbers come from :mod:`meshguard.services.report_figures`; this module only draws
+them
 with matplotlib (Agg backend, no display needed) and writes ``DIR/fig-<id>.png``,
 ``DIR/results.json`` (every figure's numbers beside the report's statements) and
 ``DIR/README.md`` (the same as tables).
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     from tqdm import tqdm
 
-    from common.report_figures import all_figures
+    from meshguard.services.report_figures import all_figures
 
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
                     _render(figure, out / png, dpi=args.dpi)
                     entries.append(_entry(figure, png))
         results = {"source": "Chen & Brennan, active control and condition monitoring of "
-                             "gear vibration; MeshGuard common/report_figures.py",
+                             "gear vibration; MeshGuard services/report_figures.py",
                    "quick": bool(args.quick), "figures": entries}
         (out / "results.json").write_text(json.dumps(results, indent=1, ensure_ascii=False))
         (out / "README.md").write_text(_readme(entries))
@@ -157,7 +158,7 @@ def _readme(entries: list[dict[str, Any]]) -> str:
     lines = [
         "# The report's figures, regenerated",
         "",
-        "Made by `meshguard figures` from MeshGuard's model (`common/report_figures.py`). "
+        "Made by `meshguard figures` from MeshGuard's model (`services/report_figures.py`). "
         "For each figure: the numbers it shows, what the report states, the closed form "
         "or the report's value where there is one, and why they differ.",
         "",

@@ -2,7 +2,8 @@
 
 On start it catches up from the monitors' stored history (the ``monitor/alerts/history``
 queryable), then follows ``monitor/alerts`` live; when a monitor comes up again it catches up
-once more. Which alerts go out and in what order is ``common.delivery``'s: after each alert
+once more. Which alerts go out and in what order is ``meshguard.common.monitoring.delivery``'s:
+after each alert
 dealt with, the rig's mark (the alert's raising time and id) is written to the state file
 (atomically), so a restarted notifier — even after ``kill -9`` — delivers nothing twice and
 skips nothing. A failed POST (network error, timeout, HTTP 5xx, 408, 429) is retried with
@@ -27,15 +28,16 @@ from pathlib import Path
 
 import zenoh
 
-from common import config as config_mod
-from common import delivery, keys
-from common.bus import HealthSource, Inbox, serving_health
-from common.config import ConfigError
-from common.credentials import open_session_as
-from common.delivery import Mark
-from common.messages import Alert, MessageError, decode
-from services import credentials_cmd
-from services.rig_feed import history_selector
+from meshguard.common import config as config_mod
+from meshguard.common.config import ConfigError
+from meshguard.common.monitoring import delivery
+from meshguard.common.monitoring.delivery import Mark
+from meshguard.common.transport.bus import HealthSource, Inbox, serving_health
+from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Alert, MessageError, decode
+from meshguard.services import credentials_cmd
+from meshguard.services.rig_feed import history_selector
 
 log = logging.getLogger("meshguard.notify")
 RETRY_STATUS = {408, 429}
@@ -66,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """The ``notify`` command: parse, then deliver until SIGINT/SIGTERM."""
-    from services.runtime import graceful_stop, setup_logging
+    from meshguard.services.runtime import graceful_stop, setup_logging
 
     if not args.url.startswith(("http://", "https://")):
         raise ConfigError(f"--url {args.url!r}: must start with http:// or https://")

@@ -1,7 +1,8 @@
 """``meshguard`` child processes: start, watch, stop — shared by ``meshguard up``, the
 benches and the tests.
 
-A child started by :func:`start` runs ``python -m services.cli ARGS`` in its own process group
+A child started by :func:`start` runs ``python -m meshguard.services.cli ARGS`` in its own process
+group
 (so a terminal's Ctrl-C reaches only the parent, which stops its children in order) and gets
 SIGTERM from the kernel when its parent dies, even by ``kill -9`` (Linux
 ``prctl(PR_SET_PDEATHSIG)``): nothing outlives the process that started it.
@@ -25,7 +26,7 @@ from typing import IO, Any
 
 import zenoh
 
-from common import keys
+from meshguard.common.wire import keys
 
 ROOT = Path(__file__).resolve().parent.parent
 STOP_TIMEOUT_S = 10.0
@@ -33,8 +34,10 @@ _PR_SET_PDEATHSIG = 1
 
 
 def meshguard_argv(*args: str) -> list[str]:
-    """The command line of ``meshguard ARGS`` run from this checkout's interpreter."""
-    return [sys.executable, "-m", "services.cli", *args]
+    """The command line of ``meshguard ARGS`` with this interpreter: ``python -P -m meshguard``,
+    so that the caller's directory is never on ``sys.path`` (a ``common/`` or ``services/``
+    package of the user's cannot shadow MeshGuard's)."""
+    return [sys.executable, "-P", "-m", "meshguard", *args]
 
 
 def _die_with(parent_pid: int) -> Callable[[], None]:
@@ -55,10 +58,10 @@ def _die_with(parent_pid: int) -> Callable[[], None]:
 def start(args: Sequence[str], *, stdout: int | IO[Any] | None = None,
           stderr: int | IO[Any] | None = None, env: dict[str, str] | None = None,
           text: bool = False) -> subprocess.Popen[Any]:
-    """Start ``meshguard ARGS`` (cwd: the repository root) in its own process group, dying
-    with this process."""
+    """Start ``meshguard ARGS`` in the caller's working directory, in its own process group,
+    dying with this process."""
     return subprocess.Popen(
-        meshguard_argv(*args), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=stdout,
+        meshguard_argv(*args), stdin=subprocess.DEVNULL, stdout=stdout,
         stderr=stderr, text=text, process_group=0, preexec_fn=_die_with(os.getpid()),
         env={**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"})
 

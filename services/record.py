@@ -1,4 +1,4 @@
-"""``meshguard record``: every message of a rig into one MCAP run file (common/run_file.py).
+"""``meshguard record``: every message of a rig into one MCAP run file (common/wire/run_file.py).
 
 Read-only: it subscribes and publishes nothing. The zenoh callback only stamps the receive
 time and enqueues (bounded; an overflow is counted and written down as a gap); a writer
@@ -22,11 +22,17 @@ from typing import IO
 
 import zenoh
 
-from common import keys
-from common.bus import Bus, Inbox, ZenohBus
-from common.messages import MessageError, SampleBlock, decode_any
-from common.run_file import GAPS_CHANNEL, MESSAGE_ENCODING, SUMMARY_METADATA, Gap, GapTracker
-from services import credentials_cmd
+from meshguard.common.transport.bus import Bus, Inbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import MessageError, SampleBlock, decode_any
+from meshguard.common.wire.run_file import (
+    GAPS_CHANNEL,
+    MESSAGE_ENCODING,
+    SUMMARY_METADATA,
+    Gap,
+    GapTracker,
+)
+from meshguard.services import credentials_cmd
 
 log = logging.getLogger("meshguard.record")
 QUEUE_MESSAGES = 65536
@@ -182,9 +188,9 @@ def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threadin
 
 
 def run(args: argparse.Namespace) -> int:
-    from common import config as config_mod
-    from common.config import ConfigError
-    from services.runtime import graceful_stop, setup_logging
+    from meshguard.common import config as config_mod
+    from meshguard.common.config import ConfigError
+    from meshguard.services.runtime import graceful_stop, setup_logging
 
     cfg = config_mod.override(config_mod.load(args.config), rig=args.rig,
                               bus={"router_endpoint": args.router})

@@ -1,4 +1,5 @@
-"""Read-only bus feed into :class:`common.rig_view.RigView`\\ s: subscribe, query, liveliness.
+"""Read-only bus feed into :class:`meshguard.services.rig_view.RigView`\\ s: subscribe, query,
+liveliness.
 
 A :class:`RigFeed` publishes nothing (a read-only identity suffices): it subscribes to the
 chosen topics of every rig matched by its selector, to the rigs' liveliness tokens, and queries
@@ -21,9 +22,9 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
-from common import keys
-from common.bus import HealthSource, Inbox, Received
-from common.messages import (
+from meshguard.common.transport.bus import HealthSource, Inbox, Received
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     Alert,
     AllocatorState,
@@ -34,7 +35,7 @@ from common.messages import (
     SensorInfo,
     TfdFrame,
 )
-from common.rig_view import RigView
+from meshguard.services.rig_view import RigView
 
 TOPIC_TYPES: dict[str, tuple[type[Message], ...]] = {
     keys.SENSOR_ACCEL: (SampleBlock,),

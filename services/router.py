@@ -17,10 +17,10 @@ from pathlib import Path
 
 import zenoh
 
-from common import credentials
-from common.config import ConfigError
-from common.connect import EndpointError, endpoint, zenoh_message
-from common.zenoh_config import listen_endpoints, router_config
+from meshguard.common.config import ConfigError
+from meshguard.common.transport import credentials
+from meshguard.common.transport.connect import EndpointError, endpoint, zenoh_message
+from meshguard.common.transport.zenoh_config import listen_endpoints, router_config
 
 log = logging.getLogger("meshguard.router")
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "deploy" / "router.json5"
@@ -102,7 +102,7 @@ def serve(conf: zenoh.Config, stop: threading.Event) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     """``meshguard router``: exit 0 when stopped, 1 if it cannot start, 2 on bad usage."""
-    from services.runtime import graceful_stop, setup_logging
+    from meshguard.services.runtime import graceful_stop, setup_logging
 
     try:
         conf = configure(args)

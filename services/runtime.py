@@ -18,8 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
 
-from common.connect import WAIT_S, ConnectInterrupted, RouterUnavailable
-from common.credentials import open_session_as
+from meshguard.common.transport.connect import WAIT_S, ConnectInterrupted, RouterUnavailable
+from meshguard.common.transport.credentials import open_session_as
 
 ROUTER_WAIT_S = WAIT_S  # how long a service started by hand waits for its router
 
@@ -60,7 +60,8 @@ def wait_for_router(endpoint: str, service: str, credentials: Path, stop: thread
     """Return once the router at ``endpoint`` lets ``service``'s identity (from the credential
     directory ``credentials``) in, logging "waiting for router at …" if it does not at once;
     :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is set
-    (:class:`ConnectInterrupted`); :class:`~common.credentials.CredentialsError` naming the
+    (:class:`ConnectInterrupted`);
+    :class:`~meshguard.common.transport.credentials.CredentialsError` naming the
     file when the identity is missing."""
     with open_session_as(service, endpoint, credentials, timeout_s=timeout_s, stop=stop,
                          log=log):

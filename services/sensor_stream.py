@@ -1,6 +1,6 @@
 """What the consumers of ``sensor/accel`` ask the sensor node when a new stream starts.
 
-A consumer reads rows by what they are (``common/sensor_layout.py``), so on the first block of
+A consumer reads rows by what they are (``common/wire/sensor_layout.py``), so on the first block of
 every stream (a new epoch: the node started or restarted, perhaps with other channels) it asks
 ``sensor/info`` once (:func:`ask_layout`), bounded in time.
 """
@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import logging
 
-from common import keys
-from common.bus import Bus
-from common.messages import MessageError, SensorInfo, decode
-from common.sensor_layout import SensorLayout
+from meshguard.common.transport.bus import Bus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import MessageError, SensorInfo, decode
+from meshguard.common.wire.sensor_layout import SensorLayout
 
 INFO_TIMEOUT_S = 2.0  # longest wait for the sensor node's sensor/info answer
 

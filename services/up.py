@@ -7,7 +7,8 @@ DAQ bridge replaying or reading it), an allocator, a controller and a monitor, a
 router; the run gets one web dashboard and one Prometheus exporter for every rig (their URLs
 printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can rely on:
 
-- A fresh credential set for the run (common/credentials.py: a random password per identity,
+- A fresh credential set for the run (common/transport/credentials.py: a random password per
+identity,
   0600 files) is written to ``--credentials DIR`` (default ``$MESHGUARD_CREDENTIALS`` or
   ``var/meshguard/credentials``) and printed (``credentials: DIR``); the router and every child
   get ``--credentials DIR``, and ``echo``/``alerts``/``status`` find it at the same default.
@@ -22,7 +23,7 @@ printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can
   status 2 (its options or configuration are wrong: it said why on stderr) is not restarted,
   it ends the run (exit 2). The services reconnect to a restarted router by themselves.
 - The children die with ``up``, even on ``kill -9`` (own process group, parent-death signal:
-  :mod:`services.procs`).
+  :mod:`meshguard.services.procs`).
 - The sensor nodes finishing (the plants after ``--revs``, the DAQ bridges at the end of a
   replay) end the run once the others have drained what was published: when no
   ``control/*`` or ``monitor/*`` message has come for ``DRAIN_QUIET_S`` (at most
@@ -49,13 +50,13 @@ from typing import Any
 
 import zenoh
 
-from common import credentials as credentials_mod
-from common import keys, messages
-from common.config import ConfigError
-from common.connect import EndpointError, open_client, parse_endpoint
-from common.credentials import client_config_for, open_session_as
-from services import procs
-from services.runtime import graceful_stop
+from meshguard.common.config import ConfigError
+from meshguard.common.transport import credentials as credentials_mod
+from meshguard.common.transport.connect import EndpointError, open_client, parse_endpoint
+from meshguard.common.transport.credentials import client_config_for, open_session_as
+from meshguard.common.wire import keys, messages
+from meshguard.services import procs
+from meshguard.services.runtime import graceful_stop
 
 log = logging.getLogger("meshguard.up")
 CONSUMERS = ("allocator", "controller", "monitor")  # per rig, started before its sensor node
@@ -320,7 +321,8 @@ def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
     """Live services (rig, service, pid) from their liveliness tokens, sorted, each with its
     ``health`` (the reply to its ``health/<service>`` query as a dict, counters as ints; None
     when a live service did not answer within ``timeout_s``), asked as the viewer identity of
-    ``credentials``. Raises :class:`~common.connect.RouterUnavailable` when no router answers
+    ``credentials``. Raises :class:`~meshguard.common.transport.connect.RouterUnavailable` when no
+    router answers
     within ``timeout_s``."""
     with open_client(lambda ms: client_config_for(credentials, "status", endpoint,
                                                   connect_timeout_ms=ms),

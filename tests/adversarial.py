@@ -24,8 +24,8 @@ import msgpack
 import numpy as np
 from hypothesis import strategies as st
 
-from common import keys
-from common.messages import (
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     AllocatorState,
     ControlCommand,

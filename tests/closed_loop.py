@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.messages import (
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     AllocatorState,
     ControllerState,

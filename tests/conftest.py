@@ -1,6 +1,6 @@
 """Shared fixtures: a real zenoh router on a free loopback port (the shipped access-control
 policy, user/password authentication), client sessions as each identity, and MeshGuard
-processes started the way a user starts them (:mod:`services.procs`).
+processes started the way a user starts them (:mod:`meshguard.services.procs`).
 
 One credential set serves the whole test session; every process a test starts finds it
 through ``$MESHGUARD_CREDENTIALS`` (a ``meshguard up`` in a test replaces it with a fresh one:
@@ -18,11 +18,11 @@ from typing import IO
 import pytest
 import zenoh
 
-from common import credentials
-from common.bus import Bus, MemoryNetwork, ZenohBus
-from services import procs
-from services.procs import ROOT, free_port
-from services.router import DEFAULT_POLICY
+from meshguard.common.transport import credentials
+from meshguard.common.transport.bus import Bus, MemoryNetwork, ZenohBus
+from meshguard.services import procs
+from meshguard.services.procs import ROOT, free_port
+from meshguard.services.router import DEFAULT_POLICY
 
 __all__ = ["ROOT", "SessionAs", "Spawn", "free_port", "gone", "up_config", "wait_alive"]
 

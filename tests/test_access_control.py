@@ -22,9 +22,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import credentials, keys
-from common.credentials import CredentialsError
-from common.zenoh_config import client_config
+from meshguard.common.transport import credentials
+from meshguard.common.transport.credentials import CredentialsError
+from meshguard.common.transport.zenoh_config import client_config
+from meshguard.common.wire import keys
 from tests.conftest import ROOT, Spawn, free_port
 
 POLICY = ROOT / "deploy" / "router.json5"
@@ -115,7 +116,8 @@ def either_endpoint(bus: Bus, request: pytest.FixtureRequest) -> str:
 
 
 def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher declared as the services declare theirs (common/bus.py, control QoS)."""
+    """A publisher declared as the services declare theirs (common/transport/bus.py, control
+    QoS)."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                      priority=zenoh.Priority.REAL_TIME, express=True,
                                      reliability=zenoh.Reliability.RELIABLE)
@@ -388,7 +390,7 @@ def test_a_run_set_replaces_only_a_run_set(tmp_path: Path) -> None:
 
 
 def meshguard(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "meshguard.services.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
 
 

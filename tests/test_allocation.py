@@ -1,4 +1,5 @@
-"""Tests of common.allocation against the report's eqs 3.1–3.12 and the drive limits."""
+"""Tests of the allocation and the actuators' geometry against the report's eqs 3.1–3.12, and
+of the drive limits."""
 
 from __future__ import annotations
 
@@ -10,16 +11,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from common.allocation import (
+from meshguard.common.control.allocation import (
     actuator_forces,
-    allocation_matrix,
     apply_limits,
+    harmonic_waveform,
+    ramp_to_zero,
+)
+from meshguard.common.model.actuators import (
+    allocation_matrix,
     equilibrium_residuals,
     equivalent_secondary_force,
-    harmonic_waveform,
     line_of_action_vector,
     max_force_ratio,
-    ramp_to_zero,
 )
 
 # The report's case (§3.2): φ = 20°, r = 0.1 m, r0 = 0.15 m.

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from common.indicator_baseline import Baseline, learn_baseline
-from common.sensor_node import Tracking, open_replay
+from meshguard.common.monitoring.indicator_baseline import Baseline, learn_baseline
+from meshguard.common.sources.sensor_node import Tracking, open_replay
 from tests.conftest import ROOT
 from tests.test_export import meshguard
 

@@ -1,4 +1,5 @@
-"""The :class:`common.bus.Bus` interface: every behaviour a service relies on, run on the
+"""The :class:`meshguard.common.transport.bus.Bus` interface: every behaviour a service relies on,
+run on the
 in-memory bus and on a real zenoh router alike (``make_bus`` fixture); services (the allocator,
 the monitor's history) wired to both; and the attacks on message trust of issue 7 that land in
 this layer (forged sequence numbers, replays, another rig's body, restarts, history queries)."""
@@ -16,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import keys
-from common.bus import (
+from meshguard.common.config import Config, override
+from meshguard.common.transport.bus import (
     Bus,
     Inbox,
     MemoryNetwork,
@@ -27,8 +28,8 @@ from common.bus import (
     Wakeup,
     ZenohBus,
 )
-from common.config import Config, override
-from common.messages import (
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     Alert,
     AllocatorState,
@@ -37,9 +38,9 @@ from common.messages import (
     SampleBlock,
     decode,
 )
-from services import alerts
-from services.allocator.service import AllocatorNode
-from services.monitor.service import MonitorNode
+from meshguard.services import alerts
+from meshguard.services.allocator.service import AllocatorNode
+from meshguard.services.monitor.service import MonitorNode
 from tests.conftest import BusFactory
 
 TIMEOUT_S = 10.0

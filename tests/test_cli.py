@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.cli import main
+from meshguard.services.cli import main
 from tests.conftest import ROOT, Spawn
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "meshguard.services.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from common.config import ConfigError
-from services import cli
+from meshguard.common.config import ConfigError
+from meshguard.services import cli
 
 
 def leaves(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common.config import Config
-from common.messages import AllocatorState, ControlCommand, SampleBlock
+from meshguard.common.config import Config
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import AllocatorState, ControlCommand, SampleBlock
 from tests.closed_loop import Recorder, start_loop, wait_for
 from tests.conftest import SessionAs, Spawn
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common import config
+from meshguard.common import config
 
 
 def test_defaults_are_the_reports_parameters() -> None:

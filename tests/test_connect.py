@@ -1,4 +1,5 @@
-"""common.connect: endpoint validation and the bounded, interruptible wait for a router."""
+"""meshguard.common.transport.connect: endpoint validation and the bounded, interruptible wait for
+a router."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from collections.abc import Callable
 import pytest
 import zenoh
 
-from common.bus import client_config
-from common.connect import (
+from meshguard.common.transport.bus import client_config
+from meshguard.common.transport.connect import (
     ConnectInterrupted,
     EndpointError,
     RouterUnavailable,

@@ -1,4 +1,4 @@
-"""The controller's mode selection and divergence arming (common/control_mode.py), on a
+"""The controller's mode selection and divergence arming (common/control/control_mode.py), on a
 synthetic per-order plant E = D + G·C_applied, without a bus."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import harmonic_control as hc
-from common.control_mode import ControlModePolicy, ControlModeState
+from meshguard.common.control import harmonic_control as hc
+from meshguard.common.control.control_mode import ControlModePolicy, ControlModeState
 
 ORDERS = (16, 32)
 G = np.array([0.08 * np.exp(-0.4j), 0.05 * np.exp(0.9j)])  # error per N

@@ -23,9 +23,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.messages import Alert, ControllerState, decode, decode_any
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Alert, ControllerState, decode, decode_any
 from tests.conftest import Spawn, free_port, wait_alive
 from tests.test_monitor_process import start
 

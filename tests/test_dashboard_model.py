@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from common import sensors
-from common.messages import Alert, ControllerState, SampleBlock
-from common.rig_view import (
+from meshguard.common.model import sensors
+from meshguard.common.wire.messages import Alert, ControllerState, SampleBlock
+from meshguard.services.rig_view import (
     AlertBook,
     History,
     RigView,
@@ -168,7 +168,7 @@ def test_view_knows_threshold_fault_angle_and_services() -> None:
 
 
 def test_band_from_the_first_values() -> None:
-    from common.messages import Metrics
+    from meshguard.common.wire.messages import Metrics
 
     view = RigView("rig1", teeth=16, gravity_m_per_s2=9.81)
     for rev in range(9):

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from common import config as config_mod
-from common import credentials
-from common.connect import parse_endpoint
-from services.cli import build_parser
+from meshguard.common import config as config_mod
+from meshguard.common.transport import credentials
+from meshguard.common.transport.connect import parse_endpoint
+from meshguard.services.cli import build_parser
 from tests.conftest import ROOT
 
 UNITS = sorted((ROOT / "deploy" / "systemd").glob("*.service"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.drive_schedule import DriveSchedule
+from meshguard.common.control.drive_schedule import DriveSchedule
 
 
 def drive(value: float) -> np.ndarray:

@@ -10,14 +10,14 @@ import h5py
 import numpy as np
 import zenoh
 
-from common.messages import SampleBlock, decode
-from common.run_file import read_run
+from meshguard.common.wire.messages import SampleBlock, decode
+from meshguard.common.wire.run_file import read_run
 from tests.conftest import ROOT, Spawn
 from tests.test_record import record_plant
 
 
 def meshguard(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "meshguard.services.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
 
 

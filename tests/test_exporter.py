@@ -95,7 +95,7 @@ def test_alerting_rules_pass_promtool() -> None:
 
 def exported_names() -> set[str]:
     """Every series name the exporter can expose, from its docstring's table."""
-    from services.exporter import service
+    from meshguard.services.exporter import service
 
     doc = service.__doc__ or ""
     names = set(re.findall(r"^(meshguard_\w+)", doc, flags=re.M))

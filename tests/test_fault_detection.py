@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import fault_detection as fd
-from common.config import Config, ConfigError, override
-from common.messages import Alert
-from common.monitoring import RevolutionAnalysis, analyse_revolution
-from common.plant_config import simulate_config as simulate
-from services.monitor.service import analysis_options
-from services.monitor.store import AlertStore
+from meshguard.common.config import Config, ConfigError, override
+from meshguard.common.monitoring import fault_detection as fd
+from meshguard.common.monitoring.analysis import RevolutionAnalysis, analyse_revolution
+from meshguard.common.sources.plant_config import simulate_config as simulate
+from meshguard.common.wire.messages import Alert
+from meshguard.services.monitor.service import analysis_options
+from meshguard.services.monitor.store import AlertStore
 
 CRACKED = override(Config(), plant={"scenario": "cracked"})
 

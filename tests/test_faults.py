@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common.config import Config
-from common.credentials import client_config_for
-from common.messages import ActuatorDrive, Alert, ControlCommand, SampleBlock, decode
-from services import procs
+from meshguard.common.config import Config
+from meshguard.common.transport.credentials import client_config_for
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import ActuatorDrive, Alert, ControlCommand, SampleBlock, decode
+from meshguard.services import procs
 from tests.conftest import ROOT, free_port, gone, up_config
 
 T = TypeVar("T")
@@ -277,7 +277,7 @@ def test_a_second_ctrl_c_forces() -> None:
     """The first SIGINT asks for a graceful stop; a second one runs the force action (``up``:
     SIGKILL every child) and exits 130 at once."""
     script = ("import time\n"
-              "from services.runtime import graceful_stop\n"
+              "from meshguard.services.runtime import graceful_stop\n"
               "with graceful_stop(on_force=lambda: print('forced', flush=True)) as stop:\n"
               "    print('running', flush=True)\n"
               "    stop.wait()\n"

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import allocation, closed_forms
-from common.config import GearConfig
+from meshguard.common.config import GearConfig
+from meshguard.common.model import actuators, closed_forms
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGURES = ["2.3", "3.2", *(f"6.1{c}" for c in "abcdef"), *(f"6.2{c}" for c in "abcdef"),
@@ -25,7 +25,8 @@ FIGURES = ["2.3", "3.2", *(f"6.1{c}" for c in "abcdef"), *(f"6.2{c}" for c in "a
 def out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     directory = tmp_path_factory.mktemp("figures")
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "figures", "--out", str(directory), "--quick",
+        [sys.executable, "-m", "meshguard.services.cli", "figures", "--out", str(directory),
+        "--quick",
          "--dpi", "50"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
     assert "figures: 100%" in proc.stderr  # the progress bar ran to the end
@@ -77,7 +78,7 @@ def test_key_numbers_match_the_closed_forms(results: dict[str, Any]) -> None:
     assert number(results, "2.3", "largest peak-to-peak ξ/f with Δf = α f") < 1e-5
     assert number(results, "2.3", "peak-to-peak ξ/f with Δf = α f near") > 1.0
     # eq. 3.12: the largest actuator force per unit P0
-    bound = allocation.max_force_ratio(0.1, 0.15, math.radians(20.0))
+    bound = actuators.max_force_ratio(0.1, 0.15, math.radians(20.0))
     assert number(results, "3.2", "max |f_i/P0|") == pytest.approx(bound, rel=1e-5)
     assert number(results, "3.2", "largest equilibrium residual") < 1e-9
     # order 16 dominates the healthy gear, in the spectrum and in the WVD and SWT
@@ -99,7 +100,7 @@ def test_parametric_sweep_matches_the_lti_closed_form_for_small_alpha() -> None:
     """For small α eq. 2.11 is nearly LTI: ξ ≈ f + Re(C_1 e^{jNΛτ} / (1 − r² + j2ζr)), so the
     peak-to-peak is 2|C_1|/|1 − r² + j2ζr| with C_1 = a_1 f (eq. 2.21b) — and with
     Δf = α f it vanishes (eq. 2.22)."""
-    from common.report_figures import parametric_peak_to_peak
+    from meshguard.services.report_figures import parametric_peak_to_peak
 
     alpha, zeta = 0.01, 0.05
     ratio = np.array([0.3, 0.7, 1.6])

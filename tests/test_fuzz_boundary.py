@@ -35,9 +35,9 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 
-from common import keys
-from common.credentials import client_config_for, router_config_for
-from common.messages import (
+from meshguard.common.transport.credentials import client_config_for, router_config_for
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     Alert,
     ControlCommand,
@@ -46,8 +46,8 @@ from common.messages import (
     SampleBlock,
     decode,
 )
-from services import procs
-from services.router import DEFAULT_POLICY
+from meshguard.services import procs
+from meshguard.services.router import DEFAULT_POLICY
 from tests import adversarial as adv
 from tests.conftest import free_port, up_config, wait_alive
 

@@ -1,4 +1,5 @@
-"""Tests of common.gear_metrics: closed forms on synthetic gear signals and invariants."""
+"""Tests of meshguard.common.dsp.gear_metrics: closed forms on synthetic gear signals and
+invariants."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from common import gear_metrics as gm
+from meshguard.common.dsp import gear_metrics as gm
 
 FloatArray = NDArray[np.float64]
 

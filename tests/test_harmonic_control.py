@@ -1,4 +1,5 @@
-"""Tests of common.harmonic_control: Fourier coefficients (eqs 4.1–4.3), the secondary-path
+"""Tests of meshguard.common.control.harmonic_control: Fourier coefficients (eqs 4.1–4.3), the
+secondary-path
 model (eq. 2.19 + ZOH), the adaptive update (eqs 4.3–4.5) against its stability theory, online
 identification and divergence detection."""
 
@@ -13,8 +14,8 @@ import pytest
 from numpy.typing import NDArray
 from scipy.signal import cont2discrete, dlsim, lfilter, ss2tf
 
-from common.allocation import harmonic_waveform
-from common.harmonic_control import (
+from meshguard.common.control.allocation import harmonic_waveform
+from meshguard.common.control.harmonic_control import (
     DivergenceDetector,
     HarmonicController,
     HarmonicControllerState,
@@ -156,7 +157,8 @@ def test_model_sign_convention() -> None:
 @lru_cache(maxsize=1)
 def sampled_mesh_filter() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Transfer function, force sample → x'' read at that sample's instant as its held force
-    starts (as common.gear_plant reads it), from scipy's exact ZOH discretisation."""
+    starts (as meshguard.common.model.gear_plant reads it), from scipy's exact ZOH
+    discretisation."""
     a = np.array([[0.0, 1.0], [-K0 / MASS, -DAMPING / MASS]])
     b = np.array([[0.0], [1.0 / MASS]])
     c = np.array([[-K0 / MASS, -DAMPING / MASS]])

@@ -1,5 +1,5 @@
 """The health query every service answers (``meshguard/<rig>/health/<service>``,
-common/health.py, ``Bus.declare_alive``) and what ``meshguard status`` makes of it."""
+common/wire/health.py, ``Bus.declare_alive``) and what ``meshguard status`` makes of it."""
 
 from __future__ import annotations
 
@@ -11,9 +11,15 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import health, keys
-from common.bus import HealthSource, Inbox, Received, SampleInbox, serving_health
-from common.messages import (
+from meshguard.common.transport.bus import (
+    HealthSource,
+    Inbox,
+    Received,
+    SampleInbox,
+    serving_health,
+)
+from meshguard.common.wire import health, keys
+from meshguard.common.wire.messages import (
     ActuatorDrive,
     ControlCommand,
     Health,
@@ -21,7 +27,7 @@ from common.messages import (
     SampleBlock,
     decode,
 )
-from services import up
+from meshguard.services import up
 from tests.conftest import BusFactory, SessionAs, Spawn, wait_alive
 
 RIG = "rig1"
@@ -133,7 +139,7 @@ def test_a_query_does_not_wait_for_the_service_loop(make_bus: BusFactory) -> Non
 def test_status_shows_health_and_a_silent_service(session_as: SessionAs, router: str,
                                                   creds: object) -> None:
     """``up.status``: per live token its health, None for a token without a health reply."""
-    from common.bus import ZenohBus
+    from meshguard.common.transport.bus import ZenohBus
     with ZenohBus(router, RIG, "monitor", creds) as bus:  # type: ignore[arg-type]
         bus.subscribe(keys.CONTROL_STATE, Inbox("monitor"))
         bus.declare_alive()

@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from common import indicator_baseline as ib
-from common.order_tracking import order_track
-from common.recordings import read_recording
+from meshguard.common.dsp.order_tracking import order_track
+from meshguard.common.monitoring import indicator_baseline as ib
+from meshguard.common.sources.recordings import read_recording
 from tests.conftest import ROOT
 
 SPR = 256

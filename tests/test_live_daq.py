@@ -1,6 +1,6 @@
-"""The live DAQ sources: the pure parts (common/live_daq.py: specs, volts ↔ newtons with the
+"""The live DAQ sources: the pure parts (common/sources/live_daq.py: specs, volts ↔ newtons with the
 limits, the output watchdog, the drive player), the live node wired to a fake *driver
-object* (common/live_node.py; the same node the real nidaqmx / sounddevice drivers sit
+object* (common/sources/live_node.py; the same node the real nidaqmx / sounddevice drivers sit
 under), the wiring of ``live_from_args``, and the two failure paths of ``meshguard run daq
 --source nidaqmx:… / sounddevice:…`` as real subprocesses: the package not installed, and
 the package there but no device (no NI-DAQmx driver, no PortAudio, no such device)."""
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.config import Config, override
-from common.live_daq import (
+from meshguard.common.config import Config, override
+from meshguard.common.dsp.order_stream import OrderStream
+from meshguard.common.dsp.order_tracking import AngleDomain
+from meshguard.common.sources.live_daq import (
     DrivePlayer,
     DriveScaling,
     DriveWatchdog,
@@ -33,13 +33,13 @@ from common.live_daq import (
     parse_live_source,
     sound_channels,
 )
-from common.live_node import DeviceError, LiveNode
-from common.messages import ActuatorDrive
-from common.order_stream import OrderStream
-from common.order_tracking import AngleDomain
-from services.cli import build_parser
-from services.daq import service as daq_service
-from services.daq_options import live_from_args
+from meshguard.common.sources.live_node import DeviceError, LiveNode
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import ActuatorDrive
+from meshguard.services.cli import build_parser
+from meshguard.services.daq import service as daq_service
+from meshguard.services.daq_options import live_from_args
 from tests.conftest import SessionAs, wait_alive
 from tests.test_export import meshguard
 from tests.test_order_tracking import (
@@ -58,7 +58,8 @@ READ = 128  # samples per acquisition (0.02 s at FS)
 
 
 class FakeDriver:
-    """A :class:`common.live_node.LiveDriver` on a synthetic gear: ``rows`` accelerometers
+    """A :class:`meshguard.common.sources.live_node.LiveDriver` on a synthetic gear: ``rows``
+    accelerometers
     (:func:`tests.test_order_tracking.gear_signal`) at the shaft angle of a ±2 % speed wander
     around 600 rpm, read in order (at once, or ``pace`` × real time like a device's sample
     clock); what the node writes, kicks and closes is recorded."""

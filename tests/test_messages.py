@@ -1,5 +1,7 @@
-"""Tests of common.messages (round trips, the wire encoding, validation, fuzzed decoding) and of
-the receive-side checks in common.bus (:class:`SeqTracker`, :meth:`Inbox.decode`).
+"""Tests of meshguard.common.wire.messages (round trips, the wire encoding, validation, fuzzed
+decoding) and of
+the receive-side checks in meshguard.common.transport.bus (:class:`SeqTracker`,
+:meth:`Inbox.decode`).
 
 The decoder's contract (messages.py docstring, ARCHITECTURE.md): ``decode(data, cls)`` returns a
 valid ``cls`` or raises a :class:`MessageError` — :class:`MalformedMessage` for bytes that are not
@@ -31,9 +33,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from common import messages as m
-from common.bus import Inbox, Received, SampleInbox, SeqTracker
-from common.messages import (
+from meshguard.common.transport.bus import Inbox, Received, SampleInbox, SeqTracker
+from meshguard.common.wire import messages as m
+from meshguard.common.wire.messages import (
     MESSAGE_TYPES,
     ActuatorDrive,
     Alert,
@@ -369,7 +371,7 @@ def test_a_field_named_like_a_header_key_is_refused_at_class_definition(name: st
 
 
 def test_the_header_key_check_survives_python_dash_o() -> None:
-    code = ("from common.messages import Message\n"
+    code = ("from meshguard.common.wire.messages import Message\n"
             "try:\n"
             "    type('Bad', (Message,), {'__annotations__': {'v': 'int'}})\n"
             "except TypeError:\n"
@@ -911,7 +913,7 @@ def test_fuzz_bit_flips_and_byte_edits(data: st.DataObject, cls: type[Message]) 
 
 
 # ---------------------------------------------------------------------------------------------
-# common.bus: SeqTracker and Inbox.decode (no zenoh session involved).
+# meshguard.common.transport.bus: SeqTracker and Inbox.decode (no zenoh session involved).
 
 
 A, B = 0xA, 0xB  # two epochs of one publisher (or two publishers)

@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import keys
-from common.bus import Inbox, MemoryBus, MemoryNetwork, MemoryQuery, QueryInbox
-from common.config import Config, override
-from common.messages import Alert, Metrics, SampleBlock, SensorInfo, decode
-from services.monitor import service
-from services.monitor.service import MonitorNode
-from services.procs import ROOT
+from meshguard.common.config import Config, override
+from meshguard.common.transport.bus import Inbox, MemoryBus, MemoryNetwork, MemoryQuery, QueryInbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Alert, Metrics, SampleBlock, SensorInfo, decode
+from meshguard.services.monitor import service
+from meshguard.services.monitor.service import MonitorNode
+from meshguard.services.procs import ROOT
 
 SPR = 512
 TEETH = 16
@@ -192,7 +192,8 @@ def test_a_bad_baseline_file_is_one_line_and_exit_2(tmp_path: Path, text: str, w
     bad.write_text(text)
     config = tmp_path / "monitor.toml"
     config.write_text(f'[monitor]\nbaseline_file = "{bad}"\ndata_dir = "{tmp_path}"\n')
-    done = subprocess.run([sys.executable, "-m", "services.cli", "run", "monitor", "--config",
+    done = subprocess.run([sys.executable, "-m", "meshguard.services.cli", "run", "monitor",
+    "--config",
                            str(config), "--router", "tcp/127.0.0.1:9"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
@@ -201,7 +202,7 @@ def test_a_bad_baseline_file_is_one_line_and_exit_2(tmp_path: Path, text: str, w
 
 
 def test_run_monitor_takes_fresh_baseline() -> None:
-    from services.cli import build_parser
+    from meshguard.services.cli import build_parser
 
     parse = build_parser().parse_args
     assert parse(["run", "monitor", "--fresh-baseline"]).fresh_baseline is True

@@ -14,9 +14,16 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.messages import Alert, ControllerState, Metrics, SampleBlock, TfdFrame, decode
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    Alert,
+    ControllerState,
+    Metrics,
+    SampleBlock,
+    TfdFrame,
+    decode,
+)
 from tests.closed_loop import toml
 from tests.conftest import ROOT, SessionAs, Spawn, wait_alive
 
@@ -240,14 +247,14 @@ def test_alerts_command_prints_history(router: str, spawn: Spawn, tmp_path: Path
     start(spawn, router, client, tmp_path,
           {"plant": {"scenario": "cracked", "fault_onset_rev": 30}}, revs=40)
     record.wait(lambda r: 39 in r.metrics, 60)
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "alerts", "--history",
+    proc = subprocess.run([sys.executable, "-m", "meshguard.services.cli", "alerts", "--history",
                            "--json", "--router", router], cwd=ROOT, capture_output=True,
                           text=True, timeout=30)
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
     assert [line["kind"] for line in lines] == ["tooth_fault"]
     assert lines[0]["angle_deg"] == pytest.approx(190, abs=5)
-    text = subprocess.run([sys.executable, "-m", "services.cli", "alerts", "--history",
+    text = subprocess.run([sys.executable, "-m", "meshguard.services.cli", "alerts", "--history",
                            "--router", router, "--severity", "alarm"], cwd=ROOT,
                           capture_output=True, text=True, timeout=30).stdout
     assert "ALARM tooth_fault at 191°: Tooth 8" in text

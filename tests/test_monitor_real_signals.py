@@ -4,7 +4,7 @@ then ``meshguard run daq`` replaying a recording at 10 × real time into ``meshg
 monitor``
 with that baseline file. The second half of h30hz0 raises no alarm; the second half of the
 broken-tooth b30hz0 raises ``indicator_excursion`` (a1's NB4 and sideband level factor, see
-common/indicator_baseline.py). The four housing channels have no fusion: every channel is
+common/monitoring/indicator_baseline.py). The four housing channels have no fusion: every channel is
 analysed, a1 the primary one.
 
 Not ``--speed 0``: unpaced, the bridge publishes 750 blocks in about 50 ms, and the stream's
@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.messages import Alert, Metrics
+from meshguard.common.wire.messages import Alert, Metrics
 from tests.closed_loop import toml
 from tests.conftest import ROOT, Spawn, wait_alive
 from tests.test_monitor_process import MonitorRecord
@@ -39,7 +39,7 @@ pytestmark = pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not a
 def healthy_baseline(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("baseline") / "h30hz0-first-half.json"
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "baseline", "learn", "--source",
+        [sys.executable, "-m", "meshguard.services.cli", "baseline", "learn", "--source",
          f"csv:{GFD / 'h30hz0.csv.gz'}", *OPTIONS, "--end-s", f"{HALF_S:.4f}", "--quiet",
          "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

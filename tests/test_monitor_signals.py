@@ -1,5 +1,5 @@
-"""common/monitor_signals.py (which signals the monitor analyses, their indicators and
-metric names) and common/monitor_baseline.py (which baseline it uses, from where)."""
+"""common/monitoring/monitor_signals.py (which signals the monitor analyses, their indicators and
+metric names) and common/monitoring/monitor_baseline.py (which baseline it uses, from where)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import fault_detection as fd
-from common import indicator_baseline as ib
-from common import monitor_signals as ms
-from common.gear_metrics import IndicatorState, condition_indicators
-from common.monitor_baseline import LEARN, BaselineChoice, choose_baseline
-from common.sensor_layout import LayoutError, SensorLayout
-from common.sensors import mesh_acceleration
+from meshguard.common.dsp.gear_metrics import IndicatorState, condition_indicators
+from meshguard.common.model.sensors import mesh_acceleration
+from meshguard.common.monitoring import fault_detection as fd
+from meshguard.common.monitoring import indicator_baseline as ib
+from meshguard.common.monitoring import monitor_signals as ms
+from meshguard.common.monitoring.monitor_baseline import LEARN, BaselineChoice, choose_baseline
+from meshguard.common.wire.sensor_layout import LayoutError, SensorLayout
 from tests.test_indicator_baseline import CH, SPR, TEETH, K, gear_revolutions
 
 HOUSING = SensorLayout(("a1", "a2", "a3", "a4"), ("housing",) * 4, (0.0,) * 4)

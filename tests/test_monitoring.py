@@ -2,7 +2,8 @@
 
 The monitor's images of the latest revolution must not depend on where in the revolution its
 first sample lies: in steady state the signal repeats, so the lag window reaches circularly
-across the revolution's edges (``common.monitoring``'s module docstring). Two checks, through
+across the revolution's edges (``meshguard.common.monitoring.analysis``'s module docstring). Two
+checks, through
 the public API only: rotating the revolution rotates the images, and the images equal the
 middle revolution of a TFD over three copies of it.
 """
@@ -13,15 +14,15 @@ import numpy as np
 import pytest
 from scipy.signal import hilbert
 
-from common import tfd
-from common.config import Config
-from common.monitoring import (
+from meshguard.common.config import Config
+from meshguard.common.dsp import tfd
+from meshguard.common.monitoring.analysis import (
     RevolutionAnalysis,
     analyse_revolution,
     image_db,
     periodic_analytic,
 )
-from services.monitor.service import analysis_options
+from meshguard.services.monitor.service import analysis_options
 
 CFG = Config()
 SPR = CFG.gear.samples_per_rev

@@ -1,4 +1,4 @@
-"""One revolution of monitoring (common/monitoring.py) on degenerate input: a silent sensor
+"""One revolution of monitoring (common/monitoring/analysis.py) on degenerate input: a silent sensor
 stream gives no NaN and no crash, only the values that are defined."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from common import gear_metrics
-from common.config import Config
-from common.monitoring import analyse_revolution, defined_values
-from services.monitor.service import analysis_options
+from meshguard.common.config import Config
+from meshguard.common.dsp import gear_metrics
+from meshguard.common.monitoring.analysis import analyse_revolution, defined_values
+from meshguard.services.monitor.service import analysis_options
 
 OPTIONS = analysis_options(Config())
 

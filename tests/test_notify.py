@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import delivery
-from common.delivery import Mark
-from common.messages import Alert, decode
-from services.rig_feed import history_selector
+from meshguard.common.monitoring import delivery
+from meshguard.common.monitoring.delivery import Mark
+from meshguard.common.wire.messages import Alert, decode
+from meshguard.services.rig_feed import history_selector
 from tests.conftest import ROOT, Spawn, wait_alive
 from tests.test_monitor_process import start
 
@@ -57,7 +57,7 @@ def test_bad_options_exit_2_with_one_line(tmp_path: Path) -> None:
     bad_state.write_text("garbage")
     for args in (["--url", "ftp://x"], ["--url", "http://x", "--rig", "A B"],
                  ["--url", "http://x", "--state", str(bad_state)]):
-        proc = subprocess.run([sys.executable, "-m", "services.cli", "notify", *args],
+        proc = subprocess.run([sys.executable, "-m", "meshguard.services.cli", "notify", *args],
                               cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr

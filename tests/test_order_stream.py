@@ -1,4 +1,4 @@
-"""Streaming order tracking (common/order_stream.py) against the whole-record tracker on the
+"""Streaming order tracking (common/dsp/order_stream.py) against the whole-record tracker on the
 same signals: a tacho run-up 300 → 900 rpm and a ±2 % speed wander tracked by its mesh
 line, cut into blocks of any size."""
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import order_tracking as ot
-from common.order_stream import OrderStream
+from meshguard.common.dsp import order_tracking as ot
+from meshguard.common.dsp.order_stream import OrderStream
 from tests.test_order_tracking import (
     FS,
     SPR,

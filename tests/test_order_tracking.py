@@ -12,8 +12,8 @@ import pytest
 import soundfile
 from nptdms import ChannelObject, TdmsWriter
 
-from common import order_tracking as ot
-from common.recordings import read_recording
+from meshguard.common.dsp import order_tracking as ot
+from meshguard.common.sources.recordings import read_recording
 from tests.conftest import ROOT
 
 FS = 6400.0

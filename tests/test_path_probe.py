@@ -1,4 +1,5 @@
-"""common/path_probe.py and the ``identify`` stage of common/control_mode.py: a secondary path
+"""common/control/path_probe.py and the ``identify`` stage of common/control/control_mode.py: a
+secondary path
 no model gives, measured from the response to the probe, then controlled."""
 
 from __future__ import annotations
@@ -6,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import harmonic_control as hc
-from common.control_mode import ControlModePolicy
-from common.path_probe import PathProbe
+from meshguard.common.control import harmonic_control as hc
+from meshguard.common.control.control_mode import ControlModePolicy
+from meshguard.common.control.path_probe import PathProbe
 
 G = np.array([0.02 * np.exp(2.3j), 0.005 * np.exp(-1.1j)])  # error unit per N, two orders
 D = np.array([3.0 - 1.0j, -0.4 + 0.9j])  # the disturbance's coefficients

@@ -9,19 +9,19 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from common import closed_forms as cf
-from common import stiffness
-from common.config import Config, override
-from common.plant_config import simulate_config as simulate
-from common.rk4 import (
+from meshguard.common.config import Config, override
+from meshguard.common.model import closed_forms as cf
+from meshguard.common.model import stiffness
+from meshguard.common.model.rk4 import (
     BlockOperator,
     MeshParameters,
     RevolutionMaps,
     bandlimited_nodes,
     node_fractions,
 )
-from common.rk4_reference import rk4_reference
-from common.simulation import order_amplitudes
+from meshguard.common.model.rk4_reference import rk4_reference
+from meshguard.common.model.simulation import order_amplitudes
+from meshguard.common.sources.plant_config import simulate_config as simulate
 
 CFG = Config()
 G = CFG.gear

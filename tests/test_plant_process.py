@@ -8,11 +8,11 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.config import Config, override
-from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode
-from common.plant_config import simulate_config as simulate
+from meshguard.common.config import Config, override
+from meshguard.common.sources.plant_config import simulate_config as simulate
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import ActuatorDrive, SampleBlock, SensorInfo, decode
 from tests.conftest import SessionAs, Spawn
 
 

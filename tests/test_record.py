@@ -13,10 +13,10 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from common import keys
-from common.bus import Inbox
-from common.messages import SampleBlock, decode
-from common.run_file import GAPS_CHANNEL, SUMMARY_METADATA, RunFileError, read_run
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import SampleBlock, decode
+from meshguard.common.wire.run_file import GAPS_CHANNEL, SUMMARY_METADATA, RunFileError, read_run
 from tests.conftest import SessionAs, Spawn, wait_alive
 
 

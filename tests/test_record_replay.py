@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.messages import Alert, decode
-from common.run_file import recorded_info
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Alert, decode
+from meshguard.common.wire.run_file import recorded_info
 from tests.closed_loop import toml
 from tests.conftest import Spawn, wait_alive
 

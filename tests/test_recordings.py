@@ -11,7 +11,7 @@ import pytest
 import soundfile
 from nptdms import ChannelObject, TdmsWriter
 
-from common import recordings as rec
+from meshguard.common.sources import recordings as rec
 from tests.conftest import ROOT
 
 FS = 8000.0

@@ -9,7 +9,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.revolution import AssemblerState, feed
+from meshguard.common.dsp.revolution import AssemblerState, feed
 
 SPR = 32
 

@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import keys
-from common.credentials import client_config_for
-from common.messages import Alert, MessageError, SampleBlock, decode
-from services import procs
-from services.rig_feed import history_selector
+from meshguard.common.transport.credentials import client_config_for
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Alert, MessageError, SampleBlock, decode
+from meshguard.services import procs
+from meshguard.services.rig_feed import history_selector
 from tests.conftest import gone
 from tests.test_faults import RESTART_S, RIG, SERVICES, STARTUP_S, Up, run_cli, service_pid, until
 

@@ -1,9 +1,9 @@
-"""common/sensor_layout.py: which rows the controller and the monitor read."""
+"""common/wire/sensor_layout.py: which rows the controller and the monitor read."""
 
 import numpy as np
 import pytest
 
-from common.sensor_layout import LayoutError, SensorLayout, error_rows
+from meshguard.common.wire.sensor_layout import LayoutError, SensorLayout, error_rows
 
 
 def test_the_plants_three_sensors_are_the_fusion_rows() -> None:

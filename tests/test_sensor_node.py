@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import sensor_node as sn
-from common.config import Config
-from common.order_tracking import order_track
-from common.recordings import read_recording
+from meshguard.common.config import Config
+from meshguard.common.dsp.order_tracking import order_track
+from meshguard.common.sources import sensor_node as sn
+from meshguard.common.sources.recordings import read_recording
 from tests.test_live_daq import FakeDriver, live_node
 from tests.test_order_tracking import FS, TEETH, gear_signal, run_up, tacho_signal, wander, write
 

@@ -22,13 +22,19 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common.bus import Inbox
-from common.config import Config
-from common.messages import ActuatorDrive, SampleBlock, SensorInfo, decode, decode_any
-from common.run_file import read_run
-from common.sensor_node import PlantNode, Tracking, open_replay
-from services.record import RunWriter
+from meshguard.common.config import Config
+from meshguard.common.sources.sensor_node import PlantNode, Tracking, open_replay
+from meshguard.common.transport.bus import Inbox
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    ActuatorDrive,
+    SampleBlock,
+    SensorInfo,
+    decode,
+    decode_any,
+)
+from meshguard.common.wire.run_file import read_run
+from meshguard.services.record import RunWriter
 from tests.conftest import SessionAs, Spawn, wait_alive
 from tests.test_order_tracking import FS, TEETH, gear_signal, wander, write
 from tests.test_record import wait_for

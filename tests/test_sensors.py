@@ -8,9 +8,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import allocation, sensors
-from common.config import Config, override
-from common.plant_config import gear_plant
+from meshguard.common.config import Config, override
+from meshguard.common.control import allocation
+from meshguard.common.model import sensors
+from meshguard.common.sources.plant_config import gear_plant
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 

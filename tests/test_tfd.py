@@ -1,4 +1,4 @@
-"""Tests of common.tfd against direct-sum references and distribution invariants.
+"""Tests of meshguard.common.dsp.tfd against direct-sum references and distribution invariants.
 
 The reference implementations below are deliberately naive (explicit Python loops over time
 ``n``, lag ``m`` and smoothing tap ``p``; the lag DFT as an explicit sum) and follow the
@@ -20,8 +20,8 @@ from numpy.typing import NDArray
 from scipy.signal import hilbert
 from scipy.signal.windows import hamming
 
-from common import tfd
-from common.tfd import choi_williams, pwvd, spwvd, swt, wvd
+from meshguard.common.dsp import tfd
+from meshguard.common.dsp.tfd import choi_williams, pwvd, spwvd, swt, wvd
 
 ComplexArray = NDArray[np.complex128]
 FloatArray = NDArray[np.float64]

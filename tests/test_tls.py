@@ -15,9 +15,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import credentials, keys
-from common.zenoh_config import Tls, client_config
-from services.cli import build_parser
+from meshguard.common.transport import credentials
+from meshguard.common.transport.zenoh_config import Tls, client_config
+from meshguard.common.wire import keys
+from meshguard.services.cli import build_parser
 from tests.closed_loop import Recorder, wait_for
 from tests.conftest import Spawn, free_port
 from tests.test_access_control import (

@@ -1,5 +1,6 @@
-"""The monitor's tooth-fault judgement (common/tooth_fault_policy.py) and flag hysteresis
-(common/alert_flags.py), without a bus: learning gate, control-transient allowance, evidence
+"""The monitor's tooth-fault judgement (common/monitoring/tooth_fault_policy.py) and flag hysteresis
+(common/monitoring/alert_flags.py), without a bus: learning gate, control-transient allowance,
+evidence
 and alarm thresholds, hysteresis, and the command history the ringing comes from."""
 
 from __future__ import annotations
@@ -9,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from common import fault_detection as fd
-from common.alert_flags import AlertFlags
-from common.tooth_fault_policy import (
+from meshguard.common.monitoring import fault_detection as fd
+from meshguard.common.monitoring.alert_flags import AlertFlags
+from meshguard.common.monitoring.tooth_fault_policy import (
     CommandHistory,
     ToothFaultPolicy,
     ToothFaultState,

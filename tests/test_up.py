@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services import procs
-from services.up import RestartPolicy
+from meshguard.services import procs
+from meshguard.services.up import RestartPolicy
 from tests.conftest import ROOT, free_port, gone
 from tests.conftest import up_config as config
 
@@ -22,7 +22,7 @@ SERVICES = {"router", "plant", "allocator", "controller", "monitor"}
 
 
 def meshguard(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
+    return [sys.executable, "-m", "meshguard.services.cli", *args]
 
 
 def pids_from(lines: list[str]) -> dict[str, int]:

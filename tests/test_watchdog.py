@@ -1,4 +1,4 @@
-"""The allocator's command watchdog (common/watchdog.py), without a bus: when it trips, what
+"""The allocator's command watchdog (common/control/watchdog.py), without a bus: when it trips, what
 it drives, when it rests, and which commands are stale."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.watchdog import CommandWatchdog, WatchdogAction, WatchdogState
+from meshguard.common.control.watchdog import CommandWatchdog, WatchdogAction, WatchdogState
 
 DOG = CommandWatchdog(timeout_revs=3)
 

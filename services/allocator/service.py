@@ -3,7 +3,7 @@
 For each valid command it synthesises the secondary force ΔF(θ) over the addressed revolution,
 splits it over the three actuators with ``F = −P0 A⁻¹ R`` (P0 = ΔF), applies the force and
 slew limits, checks the equilibrium residuals and publishes the drive and an
-:class:`~common.messages.AllocatorState` on ``control/state``.
+:class:`~meshguard.common.wire.messages.AllocatorState` on ``control/state``.
 
 It also reads ``sensor/accel`` — the block headers only — as its clock: time is the sensor
 node's, so the watchdog counts the sensor node's revolutions, not wall time. When the sensor
@@ -20,17 +20,23 @@ import threading
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
-from common import allocation, keys
-from common.bus import Bus, Inbox, ZenohBus
-from common.config import Config
-from common.messages import ActuatorDrive, AllocatorState, ControlCommand, SampleBlock
-from common.watchdog import CommandWatchdog, WatchdogState
+from meshguard.common.arrays import FloatArray
+from meshguard.common.config import Config
+from meshguard.common.control import allocation
+from meshguard.common.control.watchdog import CommandWatchdog, WatchdogState
+from meshguard.common.model import actuators
+from meshguard.common.transport.bus import Bus, Inbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    ActuatorDrive,
+    AllocatorState,
+    ControlCommand,
+    SampleBlock,
+)
 
 log = logging.getLogger("meshguard.allocator")
 WAIT_S = 1.0  # longest wait for a command or a block before looking again
-FloatArray = NDArray[np.float64]
 
 
 class AllocatorNode:
@@ -72,7 +78,7 @@ class AllocatorNode:
         forces, clipped, info = allocation.apply_limits(
             demand, max_force_n=a.max_force_n, max_slew_n_per_s=a.max_slew_n_per_s,
             fs=self.fs, previous_last=self.last_drive[:, -1])
-        residual = allocation.equilibrium_residuals(forces, delta_f, theta, **self.geometry)
+        residual = actuators.equilibrium_residuals(forces, delta_f, theta, **self.geometry)
         if clipped:
             log.warning("rev %d: drive clipped (peak demand %.1f N, limit %.1f N)",
                         cmd.apply_from_rev, info.peak_demand_n, a.max_force_n)

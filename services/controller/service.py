@@ -1,15 +1,16 @@
 """The adaptive harmonic controller: sensor/accel → control/command + control/state (§4).
 
-Revolutions are assembled by sample index (common/revolution.py). The error ε: when the
+Revolutions are assembled by sample index (common/dsp/revolution.py). The error ε: when the
 sensor stream has the report's three tangential sensors (``sensor/info``, asked on every new
-stream: common/sensor_layout.py), their readings are fused into the torsional acceleration
-(common/sensors.py) and referred back to the mesh, ε = x'', with the gear model's secondary
+stream: common/wire/sensor_layout.py), their readings are fused into the torsional acceleration
+(common/model/sensors.py) and referred back to the mesh, ε = x'', with the gear model's secondary
 path; otherwise ε is the channel ``controller.error_channel`` (a housing accelerometer, one
 sensor on the gear), whose path no model gives: it is measured first (``identify``: a probe
-command, common/path_probe.py) and tracked by recursive identification after. A stream with
+command, common/control/path_probe.py) and tracked by recursive identification after. A stream with
 neither gets zero commands (said in the log, counted as ``blind`` revolutions). Once per
 revolution i it measures ε's coefficients at the controlled orders over exactly that
-revolution, updates the command (common/harmonic_control.py, eqs 4.1–4.5) and addresses it to
+revolution, updates the command (common/control/harmonic_control.py, eqs 4.1–4.5) and addresses it
+to
 revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
 eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``.
 
@@ -35,17 +36,23 @@ from typing import cast
 
 import numpy as np
 
-from common import harmonic_control as hc
-from common import keys, sensors
-from common.allocation import max_force_ratio
-from common.bus import Bus, Inbox, SampleInbox, ZenohBus
-from common.config import Config
-from common.control_mode import ConfiguredMode, ControlModePolicy
-from common.messages import AllocatorState, ControlCommand, ControllerState, bounded_force
-from common.path_probe import PathProbe
-from common.revolution import Revolution
-from common.sensor_layout import LayoutError, error_rows
-from services.sensor_stream import ask_layout
+from meshguard.common.config import Config
+from meshguard.common.control import harmonic_control as hc
+from meshguard.common.control.control_mode import ConfiguredMode, ControlModePolicy
+from meshguard.common.control.path_probe import PathProbe
+from meshguard.common.dsp.revolution import Revolution
+from meshguard.common.model import sensors
+from meshguard.common.model.actuators import max_force_ratio
+from meshguard.common.transport.bus import Bus, Inbox, SampleInbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    AllocatorState,
+    ControlCommand,
+    ControllerState,
+    bounded_force,
+)
+from meshguard.common.wire.sensor_layout import LayoutError, error_rows
+from meshguard.services.sensor_stream import ask_layout
 
 log = logging.getLogger("meshguard.controller")
 HELLO_WAIT_S = 0.5

@@ -1,13 +1,15 @@
-"""The live devices as :class:`common.live_node.LiveDriver` objects: NI-DAQmx
+"""The live devices as :class:`meshguard.common.sources.live_node.LiveDriver` objects: NI-DAQmx
 (:class:`NidaqmxDriver`) and a sound card through PortAudio (:class:`SoundDriver`). Thin
 wrappers: what they decide (volts, the watchdog's judgement, the order tracking) is in
 ``common/``. Each package is imported only when its source is chosen (:func:`import_extra`).
 
-Opening failures are :class:`~common.live_daq.LiveSourceError` (a ``ValueError``: the
+Opening failures are :class:`~meshguard.common.sources.live_daq.LiveSourceError` (a ``ValueError``:
+the
 command prints one line and exits 2): :class:`MissingExtraError` when the package is not
 installed (naming the extra), :class:`DeviceUnavailableError` when the device, its driver
 (NI-DAQmx, PortAudio) or the asked rate or channels are not there (naming what was found).
-Failures while running are :class:`~common.live_node.DeviceError` (one line, exit 1).
+Failures while running are :class:`~meshguard.common.sources.live_node.DeviceError` (one line, exit
+1).
 
 The outputs and their safe state:
 
@@ -38,15 +40,14 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from common.live_daq import LiveSource, LiveSourceError
-from common.live_node import DeviceError
+from meshguard.common.arrays import FloatArray
+from meshguard.common.sources.live_daq import LiveSource, LiveSourceError
+from meshguard.common.sources.live_node import DeviceError
 
 __all__ = ["DeviceUnavailableError", "MissingExtraError", "NidaqmxDriver", "SoundDriver",
            "import_extra"]
 
-FloatArray = NDArray[np.float64]
 log = logging.getLogger("meshguard.daq")
 
 
@@ -267,13 +268,14 @@ class NidaqmxDriver:
 # Sound card (PortAudio)
 # --------------------------------------------------------------------------------------
 class SoundDriver:
-    """Input ``channels`` (0-based indices, :func:`common.live_daq.sound_channels`; None:
+    """Input ``channels`` (0-based indices,
+    :func:`meshguard.common.sources.live_daq.sound_channels`; None:
     all) of a sound device at ``fs_hz`` (None: the device's default rate), and its first
     three outputs when it has three, ``lead_s`` of zeros queued ahead (module docstring)."""
 
     def __init__(self, sd: ModuleType, device: str | int, channels: tuple[str, ...] | None,
                  *, fs_hz: float | None, lead_s: float) -> None:
-        from common.live_daq import sound_channels
+        from meshguard.common.sources.live_daq import sound_channels
 
         self._sd = sd
         self._where = f"sounddevice:{device}"

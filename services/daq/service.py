@@ -1,11 +1,12 @@
 """The DAQ bridge: a recording replayed, or a live device, as the rig's sensor node
 (``meshguard run daq``).
 
-Behind the sensor-node interface (common/sensor_node.py ``ReplayNode``, or
-common/live_node.py ``LiveNode`` for ``nidaqmx:``/``sounddevice:``, opened with the daq
+Behind the sensor-node interface (common/sources/sensor_node.py ``ReplayNode``, or
+common/sources/live_node.py ``LiveNode`` for ``nidaqmx:``/``sounddevice:``, opened with the daq
 options of services/daq_options.py): publishes ``sensor/accel`` blocks with the sensor-stream
 QoS (DROP, like the plant), answers ``sensor/info``, declares ``alive/daq``; a replay is paced
-at ``--speed`` × real time by the plant's :class:`common.pacing.Pacer` (0: unpaced), a live
+at ``--speed`` × real time by the plant's :class:`meshguard.common.sources.pacing.Pacer` (0:
+unpaced), a live
 node by its device's sample clock. The drives it receives are validated, logged and counted,
 and passed to the node: a replay applies nothing (it has no actuators), a live node with
 outputs drives them. At the end of the replay it stops cleanly (exit 0) unless ``--loop``;
@@ -26,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common import keys
-from common.bus import Bus, Inbox, QueryInbox, ZenohBus
-from common.config import Config
-from common.live_node import DeviceError
-from common.messages import MAX_CHANNELS, ActuatorDrive, SampleBlock, SensorInfo
-from common.order_tracking import OrderTrackingError
-from common.pacing import Pacer
-from common.sensor_node import SensorNode
+from meshguard.common.config import Config
+from meshguard.common.dsp.order_tracking import OrderTrackingError
+from meshguard.common.sources.live_node import DeviceError
+from meshguard.common.sources.pacing import Pacer
+from meshguard.common.sources.sensor_node import SensorNode
+from meshguard.common.transport.bus import Bus, Inbox, QueryInbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import MAX_CHANNELS, ActuatorDrive, SampleBlock, SensorInfo
 
 log = logging.getLogger("meshguard.daq")
 IDLE_S = 0.05

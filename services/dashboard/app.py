@@ -39,7 +39,7 @@ from bokeh.models.widgets import DataTable, Div, HTMLTemplateFormatter, Select, 
 from bokeh.palettes import Category10, Viridis256
 from bokeh.plotting import figure
 
-from common.rig_view import RigView
+from meshguard.services.rig_view import RigView
 
 RENDER_MS = 1000  # a page redraws once a second, whatever the bus rate
 ACK_TIMEOUT_S = 10.0  # a page that has not acknowledged a redraw for this long gets the next

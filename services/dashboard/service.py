@@ -1,6 +1,6 @@
 """``meshguard run dashboard``: the live web dashboard, a read-only subscriber of every rig.
 
-One zenoh session feeds the rig views (``services.rig_feed``: subscriptions, history and
+One zenoh session feeds the rig views (``meshguard.services.rig_feed``: subscriptions, history and
 sensor-info queries, liveliness; nothing is published). A Bokeh server runs in this process on
 its own thread and tornado IOLoop: every ``PUMP_MS`` a loop callback drains the bounded inboxes
 into the views within a time budget (what it cannot take in time is dropped and counted), and
@@ -24,12 +24,12 @@ from bokeh.document import Document
 from bokeh.server.server import Server
 from tornado.ioloop import IOLoop, PeriodicCallback
 
-from common import keys
-from common.bus import serving_health
-from common.config import Config
-from common.credentials import open_session_as
-from common.rig_view import RigView
-from services.rig_feed import RigFeed
+from meshguard.common.config import Config
+from meshguard.common.transport.bus import serving_health
+from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.wire import keys
+from meshguard.services.rig_feed import RigFeed
+from meshguard.services.rig_view import RigView
 
 from .app import Counters, DashboardDoc
 

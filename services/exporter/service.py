@@ -1,6 +1,7 @@
 """``meshguard run exporter``: Prometheus metrics of every rig, read-only.
 
-A :class:`services.rig_feed.RigFeed` (subscriptions to ``control/state``, ``monitor/alerts`` and
+A :class:`meshguard.services.rig_feed.RigFeed` (subscriptions to ``control/state``,
+``monitor/alerts`` and
 ``monitor/metrics`` of every rig, the alert history, liveliness; nothing published) keeps a
 rig view per rig; ``/metrics`` (prometheus-client's server on its own thread) renders the
 views at scrape time, every series labelled with its ``rig``:
@@ -39,13 +40,13 @@ from prometheus_client import start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector, CollectorRegistry
 
-from common import keys
-from common.bus import serving_health
-from common.config import Config
-from common.credentials import open_session_as
-from common.messages import Mode
-from common.rig_view import RigView, amplitude_db, controller_orders
-from services.rig_feed import RigFeed
+from meshguard.common.config import Config
+from meshguard.common.transport.bus import serving_health
+from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Mode
+from meshguard.services.rig_feed import RigFeed
+from meshguard.services.rig_view import RigView, amplitude_db, controller_orders
 
 log = logging.getLogger("meshguard.exporter")
 TOPICS = (keys.CONTROL_STATE, keys.MONITOR_ALERTS, keys.MONITOR_METRICS)

@@ -2,23 +2,30 @@
 
 A sensor stream has 1–16 rows (``SampleInbox(channels=None)``). On each new stream (a new
 epoch of the sensor node) the monitor asks ``sensor/info`` for the rows' names and mountings
-(``services.sensor_stream.ask_layout``, as the controller does; at most ``INFO_TIMEOUT_S``);
+(``meshguard.services.sensor_stream.ask_layout``, as the controller does; at most
+``INFO_TIMEOUT_S``);
 until it knows them it skips the stream's revolutions and counts them
 (``layout_unknown_revs`` in its metrics), asking again after ``INFO_RETRY_S``, doubling up to
 ``INFO_RETRY_MAX_S``. An unanswered stream of three rows is taken at once to be the report's
 three tangential sensors (the simulated plant's layout, and every earlier sensor node's; a
 warning says so), as the controller takes it: both then read the same rows, and at worst three
-housing channels are fused into a signal no baseline knows. ``common.monitor_signals`` then
+housing channels are fused into a signal no baseline knows.
+``meshguard.common.monitoring.monitor_signals`` then
 picks the signals (the fused torsional signal and/or the channels of ``monitor.channels``) and
 the primary one.
 
-Per completed revolution: on the primary signal ``common.monitoring.analyse_revolution``
+Per completed revolution: on the primary signal
+``meshguard.common.monitoring.analysis.analyse_revolution``
 (pseudo-WVD and SWT of the signal and of its residual, fault location) and the tooth-fault
-detector of ``common.tooth_fault_policy``; on every signal the condition indicators of
-``common.gear_metrics`` on the time-synchronous average of the last ``monitor.tsa_revs``
-revolutions, judged by ``common.indicator_baseline.ExcursionJudge`` against the indicator
+detector of ``meshguard.common.monitoring.tooth_fault_policy``; on every signal the condition
+indicators of
+``meshguard.common.dsp.gear_metrics`` on the time-synchronous average of the last
+``monitor.tsa_revs``
+revolutions, judged by ``meshguard.common.monitoring.indicator_baseline.ExcursionJudge`` against
+the indicator
 baseline (``indicator_excursion`` alerts, raised and cleared per signal and indicator). Which
-baselines are used and where they came from is decided by ``common.monitor_baseline``
+baselines are used and where they came from is decided by
+``meshguard.common.monitoring.monitor_baseline``
 (``monitor.baseline_file``, ``--fresh-baseline``, the store's from an earlier run) and logged
 at start; a part that is not given is learned in this run (the tooth-fault residual over
 ``monitor.baseline_revs`` revolutions, the indicators over ``monitor.indicator_learn_revs``)
@@ -51,23 +58,20 @@ from typing import Any
 
 import numpy as np
 
-from common import fault_detection as fd
-from common import indicator_baseline as ib
-from common import keys
-from common.alert_flags import AlertFlags
-from common.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus, reply_on
-from common.config import Config, ConfigError
-from common.gear_metrics import IndicatorState
-from common.messages import (
-    SEVERITY_RANK,
-    Alert,
-    AllocatorState,
-    ControllerState,
-    Metrics,
-    TfdFrame,
+from meshguard.common.config import Config, ConfigError
+from meshguard.common.dsp.gear_metrics import IndicatorState
+from meshguard.common.dsp.revolution import Revolution
+from meshguard.common.monitoring import fault_detection as fd
+from meshguard.common.monitoring import indicator_baseline as ib
+from meshguard.common.monitoring.alert_flags import AlertFlags
+from meshguard.common.monitoring.analysis import (
+    RevolutionAnalysis,
+    analyse_revolution,
+    defined_values,
+    image_db,
 )
-from common.monitor_baseline import BaselineChoice, choose_baseline
-from common.monitor_signals import (
+from meshguard.common.monitoring.monitor_baseline import BaselineChoice, choose_baseline
+from meshguard.common.monitoring.monitor_signals import (
     SEPARATOR,
     FusionGeometry,
     SignalPlan,
@@ -75,20 +79,23 @@ from common.monitor_signals import (
     metric_values,
     plan_signals,
 )
-from common.monitoring import (
-    RevolutionAnalysis,
-    analyse_revolution,
-    defined_values,
-    image_db,
-)
-from common.revolution import Revolution
-from common.sensor_layout import LayoutError, SensorLayout
-from common.tooth_fault_policy import (
+from meshguard.common.monitoring.tooth_fault_policy import (
     CommandHistory,
     ToothFaultPolicy,
     ToothVerdict,
 )
-from services.sensor_stream import ask_layout
+from meshguard.common.transport.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus, reply_on
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    SEVERITY_RANK,
+    Alert,
+    AllocatorState,
+    ControllerState,
+    Metrics,
+    TfdFrame,
+)
+from meshguard.common.wire.sensor_layout import LayoutError, SensorLayout
+from meshguard.services.sensor_stream import ask_layout
 
 from .store import AlertStore
 
@@ -128,7 +135,8 @@ def excursion_policy(cfg: Config) -> ib.ExcursionPolicy:
 
 
 def load_choice(cfg: Config, store: AlertStore | None, *, fresh: bool) -> BaselineChoice:
-    """The baselines this monitor starts with (common.monitor_baseline; ``store`` None: as
+    """The baselines this monitor starts with (meshguard.common.monitoring.monitor_baseline;
+    ``store`` None: as
     if it were empty); ConfigError (one line) for an unreadable or malformed
     ``monitor.baseline_file``."""
     mon, rig = cfg.monitor, cfg.rig
@@ -271,7 +279,8 @@ class MonitorNode:
             self.on_revolution(rev)
 
     def _ask_layout(self) -> None:
-        """Ask ``sensor/info`` (services.sensor_stream.ask_layout, as the controller does);
+        """Ask ``sensor/info`` (meshguard.services.sensor_stream.ask_layout, as the controller
+        does);
         unanswered or not analysable, ask again after ``INFO_RETRY_S``, doubling up to
         ``INFO_RETRY_MAX_S``."""
         now = time.monotonic()

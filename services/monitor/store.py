@@ -2,7 +2,8 @@
 
 Per rig it keeps the last tooth-fault residual baseline (``baselines``) and the last
 indicator baseline (``indicator_baselines``, the baseline file's JSON) learned by a monitor
-of that rig; which of them a monitor uses is decided by ``common.monitor_baseline``.
+of that rig; which of them a monitor uses is decided by
+``meshguard.common.monitoring.monitor_baseline``.
 
 An alert's ``id`` is its primary key, so storing the same alert twice (a restart replaying
 a revolution) keeps one copy. Every write commits before the alert is published.
@@ -13,10 +14,10 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
-from common import indicator_baseline as ib
-from common.fault_detection import Baseline
-from common.messages import MAX_REV, SEVERITY_RANK, Alert, decode
-from common.monitor_signals import SEPARATOR
+from meshguard.common.monitoring import indicator_baseline as ib
+from meshguard.common.monitoring.fault_detection import Baseline
+from meshguard.common.monitoring.monitor_signals import SEPARATOR
+from meshguard.common.wire.messages import MAX_REV, SEVERITY_RANK, Alert, decode
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS alerts (

@@ -2,7 +2,8 @@
 
 Publishes ``sensor/accel`` blocks (the rows of the accelerometers ``plant.sensors`` names: a
 simulated bench may have fewer than three), answers ``sensor/info``, applies ``actuator/drive`` per
-revolution (common/drive_schedule.py), and declares ``alive/plant``. Pacing: ``speed`` × real
+revolution (common/control/drive_schedule.py), and declares ``alive/plant``. Pacing: ``speed`` ×
+real
 time, 0 for unpaced; if the process stalls for more than a revolution the simulated clock
 resumes from the wall clock (counted) instead of bursting the backlog out. ``lockstep`` waits
 (bounded) for each revolution's drive before simulating it, so closed-loop runs are fast and
@@ -18,13 +19,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from common import keys
-from common.bus import Bus, Inbox, QueryInbox, ZenohBus
-from common.config import Config
-from common.drive_schedule import DriveSchedule
-from common.messages import ActuatorDrive, SampleBlock, SensorInfo, tangential_channels
-from common.pacing import Pacer
-from common.plant_config import gear_plant
+from meshguard.common.config import Config
+from meshguard.common.control.drive_schedule import DriveSchedule
+from meshguard.common.sources.pacing import Pacer
+from meshguard.common.sources.plant_config import gear_plant
+from meshguard.common.transport.bus import Bus, Inbox, QueryInbox, ZenohBus
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import (
+    ActuatorDrive,
+    SampleBlock,
+    SensorInfo,
+    tangential_channels,
+)
 
 log = logging.getLogger("meshguard.plant")
 
