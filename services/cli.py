@@ -436,7 +436,7 @@ def run_web(args: argparse.Namespace) -> int:
     if args.port is not None:
         cfg = config_mod.override(cfg, bus={f"{args.service}_port": args.port})
     setup_logging(args.service)
-    web = importlib.import_module(f"services.{args.service}.service")
+    web = importlib.import_module(f"meshguard.services.{args.service}.service")
     creds = credentials_cmd.directory(args)
     return serve(args.service, cfg.bus.router_endpoint, creds,
                  lambda stop: web.run(cfg, stop, creds, address=args.address))
