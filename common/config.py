@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -18,13 +19,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.model.stiffness import SCENARIOS
 from meshguard.common.monitoring.indicator_baseline import MIN_LEARNING_TSAS
 
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
+DEFAULT_STATE_DIR = "var/meshguard"
+"""The state directory of a deployment that names none: relative to the working directory."""
 
 
-class ConfigError(ValueError):
+class ConfigError(MeshGuardError, ValueError):
     """A configuration key is unknown, of the wrong type or out of its allowed range."""
 
 
@@ -152,7 +156,9 @@ class MonitorConfig:
     baseline_revs: int = _num(10, 1, 100000, "revolutions used to learn the baseline")
     fault_floor_m_per_s2: float = _num(0.01, 0.0, 1e6, "residual rms below which no tooth "
                                        "fault is raised, whatever the baseline")
-    data_dir: str = field(default="var/meshguard", metadata={"doc": "alert store directory"})
+    data_dir: str = field(default="", metadata={
+        "doc": "alert store and baselines directory (empty: the deployment's state directory, "
+               "--state-dir)"})
     baseline_file: str = field(default="", metadata={
         "doc": "healthy baseline (JSON, format meshguard.indicator_baseline): used if it "
                "exists, else learned in this run and written there; never the store's"})
@@ -183,6 +189,12 @@ class MonitorConfig:
     excursion_clear_revs: int = _num(12, 1, 100000, "consecutive revolutions back before it "
                                      "clears")
     excursion_clear_scale_units: float = _num(3.0, 0.0, 1e6, "back: within this many scales")
+
+    @property
+    def store_dir(self) -> Path:
+        """Where the alert store and the baselines live: ``data_dir``, else the default state
+        directory (:func:`with_paths` puts the deployment's there)."""
+        return Path(self.data_dir or DEFAULT_STATE_DIR)
 
     @property
     def learn_revs(self) -> int:
@@ -366,6 +378,28 @@ def load(path: str | Path | None = None) -> Config:
     return from_mapping(data)
 
 
+def with_paths(cfg: Config, *, base: Path, state_dir: Path) -> Config:
+    """``cfg`` with every path absolute, the one rule for paths in a TOML file and on the
+    command line alike: a relative path is relative to ``base``, the working directory of the
+    command that reads it (not to the file's directory); an empty ``monitor.data_dir`` is the
+    deployment's ``state_dir``.
+
+    >>> cfg = with_paths(override(Config(), monitor={"baseline_file": "b.json"}),
+    ...                  base=Path("/home/op"), state_dir=Path("/home/op/var/meshguard"))
+    >>> cfg.monitor.baseline_file, cfg.monitor.data_dir
+    ('/home/op/b.json', '/home/op/var/meshguard')
+    """
+    def resolve(path: str) -> str:
+        return path and os.path.abspath(base / Path(path).expanduser())
+
+    mon, st = cfg.monitor, cfg.stiffness
+    return dataclasses.replace(
+        cfg,
+        monitor=dataclasses.replace(mon, data_dir=resolve(mon.data_dir or str(state_dir)),
+                                    baseline_file=resolve(mon.baseline_file)),
+        stiffness=dataclasses.replace(st, table_file=resolve(st.table_file)))
+
+
 def override(cfg: Config, **sections: Any) -> Config:
     """Return ``cfg`` with fields replaced, e.g. ``override(cfg, plant={"scenario": "cracked"})``.
 
@@ -388,6 +422,7 @@ def override(cfg: Config, **sections: Any) -> Config:
 
 
 __all__ = [
+    "DEFAULT_STATE_DIR",
     "MIN_LEARNING_TSAS",
     "SCENARIOS",
     "AllocatorConfig",
@@ -405,5 +440,6 @@ __all__ = [
     "from_mapping",
     "load",
     "override",
+    "with_paths",
 ]
 

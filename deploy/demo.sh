@@ -7,16 +7,15 @@ set -euo pipefail
 venv=${1:-.venv}
 mg="$venv/bin/meshguard"
 router="tcp/127.0.0.1:${MESHGUARD_PORT:-7447}"
-data=${MESHGUARD_DATA:-var/demo}
+data=${MESHGUARD_DATA:-var/demo}  # the demo's state directory (--state-dir)
 creds="$data/credentials"  # `meshguard up` makes a fresh set here for its run
 dashboard_port=${MESHGUARD_DASHBOARD_PORT:-8080}
 exporter_port=${MESHGUARD_EXPORTER_PORT:-9464}
 rm -rf "$data" && mkdir -p "$data"
-printf '[monitor]\ndata_dir = "%s"\n' "$data" > "$data/demo.toml"
 pids=()
 cleanup() { for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done; wait; }
 trap cleanup EXIT INT TERM
-"$mg" up --router "$router" --config "$data/demo.toml" --credentials "$creds" \
+"$mg" up --router "$router" --state-dir "$data" \
     --scenario "${MESHGUARD_SCENARIO:-cracked}" --fault-onset-rev 30 --control adaptive \
     --control-start-rev 10 --noise 0.07 ${MESHGUARD_DEMO_REVS:+--revs "$MESHGUARD_DEMO_REVS"} \
     --dashboard-port "$dashboard_port" --exporter-port "$exporter_port" 2>"$data/services.log" &
@@ -29,12 +28,12 @@ MeshGuard demo on $router (rig1): plant, allocator, controller and monitor, acce
   metrics:    http://127.0.0.1:$exporter_port/metrics   (Prometheus)
   the services' log: $data/services.log
 From another terminal:
-  $mg status --router $router --credentials $creds
-  $mg echo control/state --count 3 --router $router --credentials $creds
-  $mg alerts --history --router $router --credentials $creds
+  $mg status --router $router --state-dir $data
+  $mg echo control/state --count 3 --router $router --state-dir $data
+  $mg alerts --history --router $router --state-dir $data
 Following alerts below (the crack appears at revolution 30, i.e. after 3 s). Ctrl-C stops.
 EOT
-"$mg" alerts --router "$router" --credentials "$creds" &
+"$mg" alerts --router "$router" --state-dir "$data" &
 pids+=($!)
 status=0
 wait "${pids[0]}" || status=$?

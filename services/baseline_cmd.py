@@ -1,10 +1,11 @@
 """``meshguard baseline learn``: learn an indicator baseline offline from a recording.
 
-The source is opened with the daq options (common/daq_options.py: the same as ``run daq``),
+The source is opened with the daq options (services/daq_options.py: the same as ``run daq``),
 brought to the angle domain, and
-:func:`meshguard.common.monitoring.indicator_baseline.learn_baseline` learns the
-robust location and scale of every indicator of every channel and the NA4/NB4 reference
-state; the result is the JSON file ``monitor.baseline_file`` names. An existing file is
+:func:`meshguard.common.monitoring.indicator_baseline.learn_baseline` learns the robust location
+and scale of every indicator of every channel and the NA4/NB4 reference state, on the
+time-synchronous averages the monitor uses (``monitor.tsa_revs``, or ``--tsa-revs``); the
+result is the JSON file ``monitor.baseline_file`` names. An existing file is
 never replaced without ``--force``.
 """
 
@@ -12,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from meshguard.services.daq_options import add_daq_options, replay_from_args
+from meshguard.services.options import absolute, load_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     learn.add_argument("--out", required=True, metavar="BASELINE.json", help="file to write")
     learn.add_argument("--revs", type=int, metavar="N",
                        help="learn from the first N revolutions only (all)")
-    learn.add_argument("--tsa-revs", type=int, default=10, metavar="K",
-                       help="revolutions per time-synchronous average (10)")
+    learn.add_argument("--tsa-revs", type=int, metavar="K",
+                       help="revolutions per time-synchronous average (config "
+                            "monitor.tsa_revs: 10); the monitor judging against the baseline "
+                            "must use the same")
     learn.add_argument("--force", action="store_true", help="replace an existing --out")
     learn.add_argument("--quiet", action="store_true", help="no progress bar")
     learn.set_defaults(handler=run)
@@ -46,14 +49,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from meshguard.common import config as config_mod
     from meshguard.common.monitoring.indicator_baseline import learn_baseline
 
-    out = Path(args.out)
+    out = absolute(args.out)
     try:
         if out.exists() and not args.force:
             raise ValueError(f"{out} exists: give --force to replace it")
-        cfg = config_mod.load(args.config)
+        cfg = load_config(args, monitor={"tsa_revs": args.tsa_revs})
+        tsa_revs = cfg.monitor.tsa_revs
         node = replay_from_args(args, cfg)
         channels = [c.name for c in node.info().channels]
         bars: list[tqdm[None]] = []  # made on the first call: no bar before an error
@@ -66,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             baseline = learn_baseline(node.domain.by_revolution(), channels=channels,
                                       teeth=args.mesh_order or cfg.gear.teeth,
-                                      tsa_revs=args.tsa_revs, revs=args.revs,
+                                      tsa_revs=tsa_revs, revs=args.revs,
                                       progress=progress)
         finally:
             for bar in bars:
@@ -76,5 +79,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"meshguard baseline learn: error: {exc}", file=sys.stderr)
         return 2
     print(f"{out}: {len(channels)} channels ({', '.join(channels)}), "
-          f"{baseline.learned_revs} revolutions, TSA of {args.tsa_revs}")
+          f"{baseline.learned_revs} revolutions, TSA of {tsa_revs}")
     return 0

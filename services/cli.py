@@ -30,12 +30,8 @@ from typing import Any, TypeAlias
 
 from meshguard.common import config as config_mod
 from meshguard.common.config import SCENARIOS, Config, ConfigError
-from meshguard.common.transport.connect import (
-    EndpointError,
-    RouterUnavailable,
-    endpoint,
-    positive_seconds,
-)
+from meshguard.common.errors import MeshGuardError
+from meshguard.common.transport.connect import positive_seconds
 from meshguard.services import (
     baseline_cmd,
     credentials_cmd,
@@ -46,6 +42,14 @@ from meshguard.services import (
     router,
 )
 from meshguard.services.daq_options import add_daq_options, daq_argv
+from meshguard.services.options import (
+    absolute,
+    add_deployment_options,
+    config_and_rig_selector,
+    credentials_dir,
+    load_config,
+    state_dir,
+)
 
 EXAMPLES = """\
 examples:
@@ -58,15 +62,6 @@ examples:
   meshguard status
   meshguard alerts --rig '*'                # live fault alerts; --history for the past
 """
-
-
-def _common(p: argparse.ArgumentParser, *, rig_help: str = "rig id ([a-z0-9-]+)") -> None:
-    p.add_argument("--config", metavar="FILE", help="deployment TOML (default: built-in "
-                   "defaults, the report's parameters; see deploy/meshguard.toml)")
-    p.add_argument("--rig", help=f"{rig_help}; overrides the config file")
-    p.add_argument("--router", metavar="ENDPOINT", type=endpoint,
-                   help="zenoh router to connect to (default from config: tcp/127.0.0.1:7447)")
-    credentials_cmd.add_option(p)
 
 
 def _model_options(p: argparse.ArgumentParser) -> None:
@@ -128,7 +123,7 @@ def _add_run(sub: Subparsers) -> None:
         "plant", help="the simulated gear with three accelerometers and three actuators",
         description="Publish sensor/accel blocks, answer sensor/info, apply actuator/drive "
                     "once per revolution.")
-    _common(plant)
+    add_deployment_options(plant)
     _model_options(plant)
     plant.add_argument("--speed", type=float, default=1.0,
                        help="pace at this multiple of real time; 0 = as fast as possible (1)")
@@ -150,12 +145,12 @@ def _add_run(sub: Subparsers) -> None:
                "a1,a2,a3 --mesh-order 32 --shaft-rpm 1785 --speed 0; meshguard run daq "
                "--source nidaqmx:Dev1 --channels ai0:2 --fs-hz 25600 --mesh-order 16 "
                "--shaft-rpm 600")
-    _common(daq)
+    add_deployment_options(daq)
     add_daq_options(daq)
     daq.set_defaults(handler=run_daq)
     for name, text in SERVICE_HELP.items():
         svc = services.add_parser(name, help=text, description=text)
-        _common(svc)
+        add_deployment_options(svc)
         if name == "controller":
             _control_options(svc)
         if name == "monitor":
@@ -169,7 +164,7 @@ def _add_run(sub: Subparsers) -> None:
             ("exporter", "Prometheus metrics of every rig at http://localhost:PORT/metrics "
                          "(read-only)", 9464)):
         svc = services.add_parser(name, help=text, description=text)
-        _common(svc, rig_help="rig shown first ([a-z0-9-]+); every rig is watched")
+        add_deployment_options(svc, rig_help="rig shown first ([a-z0-9-]+); every rig is watched")
         svc.add_argument("--port", type=int, help=f"HTTP port (config bus.{name}_port: {port})")
         svc.add_argument("--address", default="127.0.0.1",
                          help="address to listen on (127.0.0.1; 0.0.0.0 for every interface)")
@@ -193,12 +188,17 @@ def _add_up(sub: Subparsers) -> None:
         description="Start a zenoh router and, per rig, a sensor node (the simulated plant,\n"
                     "or with --source the DAQ bridge), the allocator, the controller and the\n"
                     "monitor, plus one web dashboard and one Prometheus exporter, as separate\n"
-                    "processes on loopback. Prints a line per service when it is up (with the\n"
-                    "web URLs); stops when the sensor nodes are done (after --revs, or at the\n"
-                    "end of --source) and the others have drained, or on Ctrl-C/SIGTERM\n"
-                    "(exit 0). A taken port, bad options or a child refusing its\n"
-                    "configuration: one line, exit 2.")
-    _common(up)
+                    "processes on loopback, all in this working directory (relative paths\n"
+                    "resolve here). Prints the state directory (alert store, baselines, this\n"
+                    "run's fresh credentials), then a line per service when it is up (with the\n"
+                    "web URLs). A child that dies is restarted with back-off. Stops when the\n"
+                    "sensor nodes are done (after --revs, or at the end of --source) and the\n"
+                    "others have drained, or on Ctrl-C/SIGTERM (exit 0).\n"
+                    "Exit 2 with one line: bad options, a taken port, or a child refusing its\n"
+                    "configuration. Exit 1: the router could not start (its log says why) or a\n"
+                    "child kept dying.")
+    add_deployment_options(up, router_help="endpoint of the router up starts, which every "
+                                           "child connects to")
     _model_options(up)
     _control_options(up, flag="--control")
     up.add_argument("--speed", type=float, default=1.0,
@@ -229,7 +229,7 @@ def _add_status(sub: Subparsers) -> None:
                                         "liveliness tokens, with what each one's health "
                                         "query answers: uptime, messages rejected, gaps, "
                                         "the last error (--json: every counter).")
-    _common(status, rig_help="rig id, or '*' for all rigs (default '*')")
+    add_deployment_options(status, rig_help="rig id, or '*' for all rigs (default '*')")
     status.add_argument("--json", action="store_true", help="print JSON")
     status.add_argument("--timeout", type=positive_seconds, default=2.0,
                         help="seconds to wait for the router and the replies (2); no router: "
@@ -242,7 +242,7 @@ def _add_alerts(sub: Subparsers) -> None:
         "alerts", help="follow live fault alerts, or print the stored history",
         description="Follow monitor/alerts (one line per alert), or with --history print the "
                     "alerts the monitor has stored (queryable monitor/alerts/history).")
-    _common(alerts, rig_help="rig id, or '*' for all rigs")
+    add_deployment_options(alerts, rig_help="rig id, or '*' for all rigs")
     alerts.add_argument("--history", action="store_true", help="print stored alerts and exit")
     alerts.add_argument("--from-rev", type=int, help="with --history: from this revolution")
     alerts.add_argument("--to-rev", type=int, help="with --history: up to this revolution")
@@ -260,7 +260,7 @@ def _add_echo(sub: Subparsers) -> None:
                                       "control/state, 'monitor/**') and print each decoded "
                                       "message as one JSON line; arrays are summarised.")
     echo.add_argument("key", metavar="KEY", help="topic under meshguard/<rig>/, or a full key")
-    _common(echo, rig_help="rig id, or '*' for all rigs")
+    add_deployment_options(echo, rig_help="rig id, or '*' for all rigs")
     echo.add_argument("--count", type=int, help="exit after N messages")
     echo.add_argument("--timeout", type=positive_seconds, metavar="S",
                       help="give up after S seconds (exit 1 if --count not reached)")
@@ -281,35 +281,6 @@ def build_parser() -> argparse.ArgumentParser:
     for register in COMMANDS:
         register(sub)
     return parser
-
-
-def load_config(args: argparse.Namespace) -> Config:
-    """The config file (if any) with the command line's overrides applied."""
-    cfg = config_mod.load(getattr(args, "config", None))
-    plant = {"scenario": getattr(args, "scenario", None),
-             "fault_onset_rev": getattr(args, "fault_onset_rev", None)}
-    sensors = {"noise_rms_m_per_s2": getattr(args, "noise", None),
-               "seed": getattr(args, "seed", None)}
-    bus = {"router_endpoint": getattr(args, "router", None)}
-    controller = {"mode": getattr(args, "mode", None),
-                  "control_start_rev": getattr(args, "control_start_rev", None)}
-    return config_mod.override(cfg, rig=getattr(args, "rig", None), plant=plant,
-                               sensors=sensors, bus=bus, controller=controller)
-
-
-def _config_and_rig_selector(args: argparse.Namespace, *, default: str | None
-                             ) -> tuple[Config, str]:
-    """The config, and the rig a listening command selects: ``--rig`` (an id or ``*``), else
-    ``default``, else the config's rig."""
-    from meshguard.common.wire import keys
-
-    cfg = load_config(argparse.Namespace(**{**vars(args), "rig": None}))
-    rig = args.rig or default or cfg.rig
-    try:
-        keys.check_rig(rig)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    return cfg, rig
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -364,7 +335,7 @@ def run_plant(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     setup_logging("plant")
     opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
-    creds = credentials_cmd.directory(args)
+    creds = credentials_dir(args)
     return serve("plant", cfg.bus.router_endpoint, creds,
                  lambda stop: run_service(cfg, opts, stop, creds))
 
@@ -388,7 +359,7 @@ def run_daq(args: argparse.Namespace) -> int:
         except ValueError as exc:  # SourceShapeError
             raise ConfigError(str(exc)) from None
         setup_logging("daq")
-        creds = credentials_cmd.directory(args)
+        creds = credentials_dir(args)
         return serve("daq", cfg.bus.router_endpoint, creds,  # live: the device paces
                      lambda stop: run_service(cfg, node, 0.0 if live else args.speed, stop,
                                               creds))
@@ -420,7 +391,7 @@ def _run_service(name: str, run_service: Callable[[Config, Any, Path], int],
     from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
-    creds = credentials_cmd.directory(args)
+    creds = credentials_dir(args)
     setup_logging(name)
     return serve(name, cfg.bus.router_endpoint, creds,
                  lambda stop: run_service(cfg, stop, creds))
@@ -437,7 +408,7 @@ def run_web(args: argparse.Namespace) -> int:
         cfg = config_mod.override(cfg, bus={f"{args.service}_port": args.port})
     setup_logging(args.service)
     web = importlib.import_module(f"meshguard.services.{args.service}.service")
-    creds = credentials_cmd.directory(args)
+    creds = credentials_dir(args)
     return serve(args.service, cfg.bus.router_endpoint, creds,
                  lambda stop: web.run(cfg, stop, creds, address=args.address))
 
@@ -449,13 +420,13 @@ RUN_SERVICE: dict[str, Handler] = {
 def cmd_echo(args: argparse.Namespace) -> int:
     from meshguard.services import echo
 
-    cfg, rig = _config_and_rig_selector(args, default=None)
+    cfg, rig = config_and_rig_selector(args, default=None)
     if args.count is not None and args.count < 1:
         raise ConfigError(f"--count {args.count}: must be ≥ 1")
     return _with_stop(lambda stop: echo.run(cfg.bus.router_endpoint, args.key, rig,
                                             count=args.count, timeout=args.timeout,
                                             full=args.full, stop=stop,
-                                            credentials=credentials_cmd.directory(args)))
+                                            credentials=credentials_dir(args)))
 
 
 def _passthrough(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
@@ -485,8 +456,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     if args.rigs is not None and (args.rigs < 1 or args.rig):
         raise ConfigError(f"--rigs {args.rigs}: must be ≥ 1, and not with --rig")
-    common = ["--router", cfg.bus.router_endpoint,
-              *(["--config", args.config] if args.config else [])]
+    state = state_dir(args)
+    common = ["--router", cfg.bus.router_endpoint, "--state-dir", str(state),
+              *(["--config", str(absolute(args.config))] if args.config else [])]
     argv = {"allocator": ["run", "allocator", *common],
             "controller": ["run", "controller", *common, *_passthrough(
                 args, {"mode": "--mode", "control_start_rev": "--control-start-rev"})],
@@ -515,7 +487,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     setup_logging("up")
     rigs = [cfg.rig] if args.rigs is None else [f"rig{i}" for i in range(1, args.rigs + 1)]
     return up.run(cfg.bus.router_endpoint, rigs, argv, web_urls=web_urls,
-                  credentials=credentials_cmd.directory(args))
+                  credentials=credentials_dir(args), state_dir=state)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -524,12 +496,12 @@ def cmd_status(args: argparse.Namespace) -> int:
     from meshguard.common.wire import health
     from meshguard.services import up
 
-    cfg, rig = _config_and_rig_selector(args, default="*")
+    cfg, rig = config_and_rig_selector(args, default="*")
     from meshguard.services.runtime import graceful_stop
 
     with graceful_stop() as stop:
         found = up.status(cfg.bus.router_endpoint, rig, timeout_s=args.timeout,
-                          credentials=credentials_cmd.directory(args), stop=stop)
+                          credentials=credentials_dir(args), stop=stop)
     if args.json:
         print(json.dumps(found))
     elif not found:
@@ -542,16 +514,16 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_alerts(args: argparse.Namespace) -> int:
     from meshguard.services import alerts
 
-    cfg, rig = _config_and_rig_selector(args, default=None)
+    cfg, rig = config_and_rig_selector(args, default=None)
     if args.history:
         return alerts.history(cfg.bus.router_endpoint, rig, from_rev=args.from_rev,
                               to_rev=args.to_rev, severity=args.severity, as_json=args.json,
                               timeout=args.timeout,
-                              credentials=credentials_cmd.directory(args))
+                              credentials=credentials_dir(args))
     return _with_stop(lambda stop: alerts.follow(cfg.bus.router_endpoint, rig,
                                                  severity=args.severity, as_json=args.json,
                                                  stop=stop,
-                                                 credentials=credentials_cmd.directory(args)))
+                                                 credentials=credentials_dir(args)))
 
 
 # One register function per command, in --help order; a plug-in command module adds
@@ -563,17 +535,24 @@ COMMANDS: list[Callable[[Subparsers], None]] = [
 ]
 
 
+def process_title(args: argparse.Namespace) -> str:
+    """What ``ps`` shows for this process: ``meshguard monitor rig1``, ``meshguard up``."""
+    what: str = args.service if args.command == "run" else args.command
+    rig = getattr(args, "rig", None)
+    return " ".join(["meshguard", what, *([rig] if rig else [])])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    import setproctitle
+
     args = build_parser().parse_args(argv)
+    setproctitle.setproctitle(process_title(args))
     handler: Handler = args.handler
     try:
         return handler(args)
-    except (ConfigError, EndpointError) as exc:
+    except MeshGuardError as exc:  # one line; 2: wrong input, 1: at run time (errors.py)
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except RouterUnavailable as exc:
-        print(f"meshguard {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return exc.exit_status
     except KeyboardInterrupt:
         return 130
 

@@ -1,6 +1,5 @@
 """``meshguard credentials``: make the credential directory the router and every service read
-their identity from (common/transport/credentials.py), and the ``--credentials DIR`` option of the
-commands that connect to the router."""
+their identity from (common/transport/credentials.py)."""
 
 from __future__ import annotations
 
@@ -28,21 +27,6 @@ examples:
   meshguard router --credentials ./creds &
   meshguard echo sensor/accel --credentials ./creds --count 3
 """
-
-
-def add_option(parser: argparse.ArgumentParser) -> None:
-    """``--credentials DIR`` on a command that connects to the router."""
-    parser.add_argument(
-        "--credentials", metavar="DIR", type=Path,
-        help="credential directory with this command's identity file (default: "
-             f"${credentials.DIRECTORY_ENV} or {credentials.DEFAULT_DIRECTORY}, the set "
-             "`meshguard up` makes for its run; `meshguard credentials init DIR` makes one)")
-
-
-def directory(args: argparse.Namespace) -> Path:
-    """The credential directory ``args`` names, or the default one."""
-    given = getattr(args, "credentials", None)
-    return Path(given) if given is not None else credentials.default_directory()
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -28,7 +28,6 @@ from pathlib import Path
 
 import zenoh
 
-from meshguard.common import config as config_mod
 from meshguard.common.config import ConfigError
 from meshguard.common.monitoring import delivery
 from meshguard.common.monitoring.delivery import Mark
@@ -36,7 +35,13 @@ from meshguard.common.transport.bus import HealthSource, Inbox, serving_health
 from meshguard.common.transport.credentials import open_session_as
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, MessageError, decode
-from meshguard.services import credentials_cmd
+from meshguard.services.options import (
+    absolute,
+    add_deployment_options,
+    config_and_rig_selector,
+    credentials_dir,
+    state_dir,
+)
 from meshguard.services.rig_feed import history_selector
 
 log = logging.getLogger("meshguard.notify")
@@ -56,13 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--url", required=True, help="webhook URL (http:// or https://)")
     p.add_argument("--severity", choices=("info", "warning", "alarm"), default="alarm",
                    help="minimum severity to send (alarm); clearings are always sent")
-    p.add_argument("--rig", default="*", help="rig id, or '*' for every rig (default '*')")
     p.add_argument("--state", metavar="FILE",
                    help="where the last delivered alert is remembered (default: "
-                        "<monitor.data_dir>/notify-<hash of the URL>.json)")
-    p.add_argument("--config", metavar="FILE", help="deployment TOML (router, data_dir)")
-    p.add_argument("--router", metavar="ENDPOINT", help="zenoh router (default from config)")
-    credentials_cmd.add_option(p)
+                        "<state-dir>/notify-<hash of the URL>.json)")
+    add_deployment_options(p, rig_help="rig id, or '*' for every rig (default '*')")
     p.set_defaults(handler=run)
 
 
@@ -72,13 +74,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.url.startswith(("http://", "https://")):
         raise ConfigError(f"--url {args.url!r}: must start with http:// or https://")
-    try:
-        keys.check_rig(args.rig)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    cfg = config_mod.override(config_mod.load(args.config),
-                              bus={"router_endpoint": args.router})
-    state = Path(args.state) if args.state else Path(cfg.monitor.data_dir) / (
+    cfg, rig = config_and_rig_selector(args, default="*")
+    state = absolute(args.state) if args.state else state_dir(args) / (
         f"notify-{hashlib.sha256(args.url.encode()).hexdigest()[:12]}.json")
     try:
         marks = delivery.load_marks(state.read_text()) if state.exists() else {}
@@ -87,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("notify")
     notifier = Notifier(args.url, args.severity, state, marks)
     with graceful_stop() as stop:
-        return notifier.run(cfg.bus.router_endpoint, args.rig, stop, home_rig=cfg.rig,
-                            credentials=credentials_cmd.directory(args))
+        return notifier.run(cfg.bus.router_endpoint, rig, stop, home_rig=cfg.rig,
+                            credentials=credentials_dir(args))
 
 
 class Notifier:

@@ -32,7 +32,12 @@ from meshguard.common.wire.run_file import (
     Gap,
     GapTracker,
 )
-from meshguard.services import credentials_cmd
+from meshguard.services.options import (
+    absolute,
+    add_deployment_options,
+    credentials_dir,
+    load_config,
+)
 
 log = logging.getLogger("meshguard.record")
 QUEUE_MESSAGES = 65536
@@ -49,10 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Ctrl-C or SIGTERM: the file is then complete (MCAP summary written).",
         epilog="example: meshguard record --rig rig1 --out run.mcap --topics sensor/accel,"
                "control/state")
-    p.add_argument("--config", metavar="FILE", help="deployment TOML")
-    p.add_argument("--rig", help="rig id ([a-z0-9-]+); overrides the config file")
-    p.add_argument("--router", metavar="ENDPOINT", help="zenoh router to connect to")
-    credentials_cmd.add_option(p)
+    add_deployment_options(p)
     p.add_argument("--out", required=True, metavar="RUN.mcap", help="file to write")
     p.add_argument("--topics", metavar="T1,T2",
                    help="topics under meshguard/<rig>/ to record (default: all, '**')")
@@ -188,17 +190,15 @@ def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threadin
 
 
 def run(args: argparse.Namespace) -> int:
-    from meshguard.common import config as config_mod
     from meshguard.common.config import ConfigError
     from meshguard.services.runtime import graceful_stop, setup_logging
 
-    cfg = config_mod.override(config_mod.load(args.config), rig=args.rig,
-                              bus={"router_endpoint": args.router})
+    cfg = load_config(args)
     topics = ["**"] if not args.topics else [t.strip() for t in args.topics.split(",")]
     for topic in topics:
         if not topic or topic.startswith("/") or topic.endswith("/"):
             raise ConfigError(f"--topics: {topic!r} is not a topic like sensor/accel")
     setup_logging("record")
     with graceful_stop() as stop:
-        return record(cfg.bus.router_endpoint, cfg.rig, Path(args.out), topics, stop,
-                      credentials_cmd.directory(args))
+        return record(cfg.bus.router_endpoint, cfg.rig, absolute(args.out), topics, stop,
+                      credentials_dir(args))

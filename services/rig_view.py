@@ -33,7 +33,6 @@ from meshguard.common.arrays import FloatArray
 from meshguard.common.dsp.revolution import AssemblerState, feed
 from meshguard.common.model import sensors
 from meshguard.common.wire.messages import (
-    SEVERITY_RANK,
     ActuatorDrive,
     Alert,
     AllocatorState,
@@ -379,8 +378,3 @@ class RigView:
         if "daq" in self.services:
             names.discard("plant")  # a DAQ bridge stands in for the plant
         return {name: bool(self.services.get(name)) for name in sorted(names)}
-
-
-def severity_at_least(alert: Alert, severity: str) -> bool:
-    """Whether ``alert`` is at or above ``severity`` (``info``, ``warning``, ``alarm``)."""
-    return SEVERITY_RANK[alert.severity] >= SEVERITY_RANK[severity]

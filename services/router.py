@@ -21,9 +21,11 @@ from meshguard.common.config import ConfigError
 from meshguard.common.transport import credentials
 from meshguard.common.transport.connect import EndpointError, endpoint, zenoh_message
 from meshguard.common.transport.zenoh_config import listen_endpoints, router_config
+from meshguard.services.options import absolute, add_state_options, credentials_dir
+from meshguard.services.package_data import deploy_file
 
 log = logging.getLogger("meshguard.router")
-DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "deploy" / "router.json5"
+DEFAULT_POLICY = deploy_file("router.json5")
 
 DESCRIPTION = """\
 Run the zenoh router every MeshGuard service connects to as a client (zenoh's router is a
@@ -46,13 +48,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("router", help="run the zenoh router, with authentication and access "
                                       "control", description=DESCRIPTION, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--credentials", metavar="DIR", type=Path,
-                   help="credential directory (router-users.txt; ca.pem, router-cert.pem, "
-                        "router-key.pem for tls/) (default: $MESHGUARD_CREDENTIALS or "
-                        f"{credentials.DEFAULT_DIRECTORY}, where `meshguard up` puts its set)")
+    add_state_options(p)  # credentials: router-users.txt; ca.pem, router-*.pem for tls/
     p.add_argument("--config", metavar="FILE.json5", type=Path, default=DEFAULT_POLICY,
                    help="zenoh router configuration with the access-control policy "
-                        "(deploy/router.json5)")
+                        "(default: the installed deploy/router.json5)")
     p.add_argument("--listen", metavar="ENDPOINT", action="append",
                    help="endpoint to listen on, tcp/HOST:PORT or tls/HOST:PORT; repeatable "
                         "(default: the config file's, tcp/127.0.0.1:7447)")
@@ -80,9 +79,8 @@ def configure(args: argparse.Namespace) -> zenoh.Config:
                               f"zenoh's user/password authenticates only the dialling side)")
     if not args.config.is_file():
         raise ConfigError(f"--config {args.config}: no such file")
-    return credentials.router_config_for(args.credentials or credentials.default_directory(),
-                                         config_file=args.config, listen=listen,
-                                         connect=connect)
+    return credentials.router_config_for(credentials_dir(args), config_file=absolute(args.config),
+                                         listen=listen, connect=connect)
 
 
 def serve(conf: zenoh.Config, stop: threading.Event) -> int:

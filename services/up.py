@@ -7,11 +7,15 @@ DAQ bridge replaying or reading it), an allocator, a controller and a monitor, a
 router; the run gets one web dashboard and one Prometheus exporter for every rig (their URLs
 printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can rely on:
 
+- Everything runs in the caller's working directory, and every relative path resolves there
+  (services/options.py). The deployment's state directory (``--state-dir``, else
+  ``$MESHGUARD_STATE_DIR``, else ``./var/meshguard``) is printed (``state: DIR``) and given to
+  every child: it holds the alert store, the baselines and the run's credentials.
 - A fresh credential set for the run (common/transport/credentials.py: a random password per
-identity,
-  0600 files) is written to ``--credentials DIR`` (default ``$MESHGUARD_CREDENTIALS`` or
-  ``var/meshguard/credentials``) and printed (``credentials: DIR``); the router and every child
-  get ``--credentials DIR``, and ``echo``/``alerts``/``status`` find it at the same default.
+  identity, 0600 files) is written to ``--credentials DIR`` (default
+  ``$MESHGUARD_CREDENTIALS``, else ``<state>/credentials``) and printed (``credentials:
+  DIR``); the router and every child get ``--credentials DIR``, and
+  ``echo``/``alerts``/``status`` started in the same directory find it at the same default.
   A set ``up`` did not make (``meshguard credentials init``) is never replaced (exit 2).
 - A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
   not start, and a program that is not a router on the port cannot make it hang; likewise
@@ -206,11 +210,13 @@ def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]],
 
 
 def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], *,
-        credentials: Path, web_urls: dict[str, tuple[str, int, str]] | None = None,
+        credentials: Path, state_dir: Path,
+        web_urls: dict[str, tuple[str, int, str]] | None = None,
         policy: RestartPolicy = RestartPolicy()) -> int:
     """Run the router and every rig's services until the sensor nodes are done or a signal
     stops it, with a fresh credential set for this run in ``credentials`` (printed; never
-    replacing a set ``up`` did not make). ``web_urls[service] = (host, port, url)`` for each
+    replacing a set ``up`` did not make) and the deployment's state in ``state_dir`` (printed;
+    the children get it as ``--state-dir``). ``web_urls[service] = (host, port, url)`` for each
     web service of ``service_argv``: its port is checked, its URL printed once it is up.
     Raises :class:`ConfigError` (exit 2) if a port is taken or ``credentials`` holds
     another set."""
@@ -227,8 +233,9 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
         if not procs.port_is_free(web_host, web_port):
             raise ConfigError(f"the {service}'s port {web_port} is taken; choose another with "
                               f"--{service}-port PORT, or leave it out with --no-{service}")
-    credentials = Path(credentials).resolve()  # the children run in the repository root
+    credentials = Path(credentials).resolve()
     credentials_mod.init_for_run(credentials)
+    print(f"state: {Path(state_dir).resolve()}", flush=True)
     print(f"credentials: {credentials}", flush=True)
     router, services = plan(endpoint, rigs, service_argv, credentials)
     sup = Supervisor(router, services, policy, (host, port))

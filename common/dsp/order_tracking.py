@@ -99,6 +99,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import median_filter
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 
 __all__ = [
     "AngleDomain",
@@ -123,7 +124,7 @@ Mode = Literal["tacho", "mesh", "none"]
 MODES: tuple[Mode, ...] = ("tacho", "mesh", "none")
 
 
-class OrderTrackingError(ValueError):
+class OrderTrackingError(MeshGuardError, ValueError):
     """A signal that cannot be brought to the angle domain as asked."""
 
 

@@ -81,6 +81,7 @@ from numpy.typing import ArrayLike
 
 from meshguard.common.arrays import FloatArray
 from meshguard.common.dsp.gear_metrics import IndicatorState, VarianceHistory, condition_indicators
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.monitoring import fault_detection as fd
 
 __all__ = [
@@ -108,7 +109,7 @@ ChannelIndicators = dict[str, dict[str, float]]
 EventType = Literal["indicator_excursion", "indicator_excursion_cleared"]
 
 
-class BaselineError(ValueError):
+class BaselineError(MeshGuardError, ValueError):
     """A baseline that cannot be learned or read."""
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 
 __all__ = [
     "LIVE_SCHEMES",
@@ -64,7 +65,7 @@ EXTRAS: dict[LiveScheme, str] = {"nidaqmx": "nidaqmx", "sounddevice": "sound"}
 _RANGE = re.compile(r"^(?P<stem>[A-Za-z_]*?)(?P<lo>\d+):(?P<hi>\d+)$")
 
 
-class LiveSourceError(ValueError):
+class LiveSourceError(MeshGuardError, ValueError):
     """A malformed live source or channel spec (one line, what to write instead)."""
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from meshguard.common.arrays import FloatArray
 from meshguard.common.dsp.order_stream import OrderStream
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.sources.live_daq import (
     DrivePlayer,
     DriveScaling,
@@ -48,8 +49,10 @@ __all__ = ["DeviceError", "LiveDriver", "LiveNode"]
 
 
 
-class DeviceError(RuntimeError):
+class DeviceError(MeshGuardError, RuntimeError):
     """The device failed while running (overflow, unplugged, driver error): one line."""
+
+    exit_status = 1
 
 
 class LiveDriver(Protocol):

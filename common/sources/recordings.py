@@ -62,6 +62,7 @@ from typing import Literal
 import numpy as np
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 
 __all__ = [
     "ChannelError",
@@ -84,7 +85,7 @@ _GZIP_MAGIC = b"\x1f\x8b"
 _DELIMITERS = ",;\t "
 
 
-class RecordingError(ValueError):
+class RecordingError(MeshGuardError, ValueError):
     """Base class: a recording that cannot be read as asked."""
 
 

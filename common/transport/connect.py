@@ -24,6 +24,8 @@ from collections.abc import Callable
 
 import zenoh
 
+from meshguard.common.errors import MeshGuardError
+
 PROTOCOLS = ("tcp", "tls")
 ATTEMPT_MS = 500  # one zenoh.open attempt: how long Ctrl-C may go unnoticed
 WAIT_S = 10.0  # how long a client waits for its router unless told otherwise
@@ -31,12 +33,14 @@ _HOST = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])
 _RUST_PATH = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
 
-class EndpointError(ValueError, argparse.ArgumentTypeError):
+class EndpointError(MeshGuardError, ValueError, argparse.ArgumentTypeError):
     """A malformed endpoint; usable as the error of an argparse ``type=`` callable."""
 
 
-class RouterUnavailable(ConnectionError):
+class RouterUnavailable(MeshGuardError, ConnectionError):
     """No router answered at the endpoint within the timeout."""
+
+    exit_status = 1
 
 
 class ConnectInterrupted(RouterUnavailable):

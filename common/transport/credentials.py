@@ -68,7 +68,7 @@ CA_FILE = "ca.pem"
 CA_KEY_FILE = "ca-key.pem"
 ROUTER_CERT_FILE = "router-cert.pem"
 ROUTER_KEY_FILE = "router-key.pem"
-DEFAULT_DIRECTORY = Path("var/meshguard/credentials")
+STATE_SUBDIR = "credentials"  # a deployment's set: <state dir>/credentials
 RUN_MARKER = "made-by-meshguard-up"
 DIRECTORY_ENV = "MESHGUARD_CREDENTIALS"
 CERT_DAYS = 825
@@ -101,12 +101,6 @@ def identity_of(service: str) -> str:
     except KeyError:
         raise CredentialsError(f"no identity for {service!r}: one of "
                                f"{', '.join(sorted(SERVICE_IDENTITY))}") from None
-
-
-def default_directory() -> Path:
-    """``$MESHGUARD_CREDENTIALS``, else ``var/meshguard/credentials`` (where ``meshguard up``
-    writes its run's set)."""
-    return Path(os.environ.get(DIRECTORY_ENV) or DEFAULT_DIRECTORY)
 
 
 def _secret_file(path: Path) -> Path:

@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.wire import keys
 
 SCHEMA_VERSION = 2
@@ -74,7 +75,7 @@ _RIG = re.compile(r"[a-z0-9-]{1,32}")  # keys.check_rig without the '*' wildcard
 M = TypeVar("M", bound="Message")
 
 
-class MessageError(ValueError):
+class MessageError(MeshGuardError, ValueError):
     """A message that cannot be accepted; ``reason`` names the kind for counting."""
 
     reason = "invalid"

@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.wire.messages import Message, MessageError, SampleBlock, SensorInfo, decode
 
 __all__ = [
@@ -49,7 +50,7 @@ GapKind = Literal["seq", "sample_index", "queue_overflow"]
 GAP_KINDS: tuple[GapKind, ...] = ("seq", "sample_index", "queue_overflow")
 
 
-class RunFileError(ValueError):
+class RunFileError(MeshGuardError, ValueError):
     """A run file that cannot be read: missing, empty, truncated, or not MCAP."""
 
 

@@ -19,13 +19,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.wire.messages import SensorInfo, tangential_channels
 
 FUSION_SENSORS = 3
 SPACING_TOLERANCE_DEG = 1.0  # how far from 120° apart three tangential sensors may be
 
 
-class LayoutError(ValueError):
+class LayoutError(MeshGuardError, ValueError):
     """A configured channel that the sensor node does not have."""
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from meshguard.common.config import Config
 from meshguard.common.dsp.order_tracking import OrderTrackingError
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.sources.live_node import DeviceError
 from meshguard.common.sources.pacing import Pacer
 from meshguard.common.sources.sensor_node import SensorNode
@@ -37,10 +38,9 @@ from meshguard.common.wire import keys
 from meshguard.common.wire.messages import MAX_CHANNELS, ActuatorDrive, SampleBlock, SensorInfo
 
 log = logging.getLogger("meshguard.daq")
-IDLE_S = 0.05
 
 
-class SourceShapeError(ValueError):
+class SourceShapeError(MeshGuardError, ValueError):
     """The source cannot be published in this wire format."""
 
 

@@ -178,7 +178,7 @@ class MonitorNode:
         self.samples = SampleInbox("monitor", self.spr, maxsize=16384, channels=None)
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
-        self.store = AlertStore(Path(cfg.monitor.data_dir) / "alerts.sqlite")
+        self.store = AlertStore(cfg.monitor.store_dir.absolute() / "alerts.sqlite")
         self.choice = load_choice(cfg, self.store, fresh=fresh_baseline)
         bus.subscribe(keys.SENSOR_ACCEL, self.samples)
         bus.subscribe(keys.CONTROL_STATE, self.states)
@@ -550,6 +550,6 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
         node = MonitorNode(cfg, bus, fresh_baseline=fresh_baseline)
         log.info("monitor up: rig %s, %s + swt every revolution (hop %d), indicators on TSAs "
                  "of %d revolutions, alerts in %s", cfg.rig, cfg.monitor.kernel,
-                 cfg.monitor.hop_samples, cfg.monitor.tsa_revs, cfg.monitor.data_dir)
+                 cfg.monitor.hop_samples, cfg.monitor.tsa_revs, node.store.path)
         node.run(stop)
     return 0
