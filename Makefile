@@ -15,7 +15,7 @@ demo: $(STAMP)
 	bash deploy/demo.sh $(VENV)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check common services tests bench
+	$(VENV)/bin/ruff check meshguard/__init__.py meshguard/__main__.py common services tests bench
 
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
