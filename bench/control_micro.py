@@ -75,8 +75,7 @@ class _NullPut:
 
 class _NullBus:
     """Enough of :class:`meshguard.common.transport.bus.Bus` for ``ControllerNode``: publishers
-    encode, nothing
-    is sent."""
+    encode, nothing is sent."""
 
     rig = RIG
 

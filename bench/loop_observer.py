@@ -28,8 +28,7 @@ class Observer:
     """Subscriptions of the bench session. During the run the callbacks only stamp the
     arrival time and keep the raw payload (so that this process loads the machine as little
     as possible); :meth:`finish` decodes everything with ``meshguard.common.wire.messages`` and
-    files it by
-    revolution."""
+    files it by revolution."""
 
     KINDS = ("accel", "command", "drive", "state")
 

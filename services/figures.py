@@ -1,8 +1,7 @@
 """``meshguard figures --out DIR``: the report's figures as PNGs, with their numbers.
 
 The data and the numbers come from :mod:`meshguard.services.report_figures`; this module only draws
-them
-with matplotlib (Agg backend, no display needed) and writes ``DIR/fig-<id>.png``,
+them with matplotlib (Agg backend, no display needed) and writes ``DIR/fig-<id>.png``,
 ``DIR/results.json`` (every figure's numbers beside the report's statements) and
 ``DIR/README.md`` (the same as tables).
 """

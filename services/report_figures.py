@@ -8,11 +8,10 @@ writes files: ``services/figures.py`` renders the figures with matplotlib.
 Sources of the numbers: the RK4 mesh model of eq. 2.10
 (:func:`meshguard.common.model.simulation.simulate`),
 the closed forms of section 2 (:mod:`meshguard.common.model.closed_forms`), the actuator allocation
-of
-section 3 (:mod:`meshguard.common.control.allocation`), the harmonic controller's secondary-path
-model
-(:mod:`meshguard.common.control.harmonic_control`) and the time-frequency distributions of section 5
-(:mod:`meshguard.common.dsp.tfd`). Default parameters are the report's (section 6: m = 12 kg, ζ =
+of section 3 (:mod:`meshguard.common.control.allocation`), the harmonic controller's secondary-path
+model (:mod:`meshguard.common.control.harmonic_control`) and the time-frequency distributions of
+section 5 (:mod:`meshguard.common.dsp.tfd`). Default parameters are the report's (section 6: m = 12
+kg, ζ =
 0.03,
 F = 500 N, k0 = 5·10⁸ N/m, N = 16, 600 RPM, 512 samples per revolution).
 """

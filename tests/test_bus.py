@@ -1,8 +1,8 @@
 """The :class:`meshguard.common.transport.bus.Bus` interface: every behaviour a service relies on,
-run on the
-in-memory bus and on a real zenoh router alike (``make_bus`` fixture); services (the allocator,
-the monitor's history) wired to both; and the attacks on message trust of issue 7 that land in
-this layer (forged sequence numbers, replays, another rig's body, restarts, history queries)."""
+run on the in-memory bus and on a real zenoh router alike (``make_bus`` fixture); services (the
+allocator, the monitor's history) wired to both; and the attacks on message trust of issue 7 that
+land in this layer (forged sequence numbers, replays, another rig's body, restarts, history
+queries)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,6 @@
 """Tests of meshguard.common.control.harmonic_control: Fourier coefficients (eqs 4.1–4.3), the
-secondary-path
-model (eq. 2.19 + ZOH), the adaptive update (eqs 4.3–4.5) against its stability theory, online
-identification and divergence detection."""
+secondary-path model (eq. 2.19 + ZOH), the adaptive update (eqs 4.3–4.5) against its stability
+theory, online identification and divergence detection."""
 
 from __future__ import annotations
 

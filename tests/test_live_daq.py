@@ -59,10 +59,9 @@ READ = 128  # samples per acquisition (0.02 s at FS)
 
 class FakeDriver:
     """A :class:`meshguard.common.sources.live_node.LiveDriver` on a synthetic gear: ``rows``
-    accelerometers
-    (:func:`tests.test_order_tracking.gear_signal`) at the shaft angle of a ±2 % speed wander
-    around 600 rpm, read in order (at once, or ``pace`` × real time like a device's sample
-    clock); what the node writes, kicks and closes is recorded."""
+    accelerometers (:func:`tests.test_order_tracking.gear_signal`) at the shaft angle of a ±2 %
+    speed wander around 600 rpm, read in order (at once, or ``pace`` × real time like a device's
+    sample clock); what the node writes, kicks and closes is recorded."""
 
     def __init__(self, *, rows: int = 3, outputs: int = 3, duration_s: float = 30.0,
                  pace: float | None = None, tacho: bool = False) -> None:

@@ -1,6 +1,5 @@
 """Tests of meshguard.common.wire.messages (round trips, the wire encoding, validation, fuzzed
-decoding) and of
-the receive-side checks in meshguard.common.transport.bus (:class:`SeqTracker`,
+decoding) and of the receive-side checks in meshguard.common.transport.bus (:class:`SeqTracker`,
 :meth:`Inbox.decode`).
 
 The decoder's contract (messages.py docstring, ARCHITECTURE.md): ``decode(data, cls)`` returns a

@@ -3,9 +3,8 @@
 The monitor's images of the latest revolution must not depend on where in the revolution its
 first sample lies: in steady state the signal repeats, so the lag window reaches circularly
 across the revolution's edges (``meshguard.common.monitoring.analysis``'s module docstring). Two
-checks, through
-the public API only: rotating the revolution rotates the images, and the images equal the
-middle revolution of a TFD over three copies of it.
+checks, through the public API only: rotating the revolution rotates the images, and the images
+equal the middle revolution of a TFD over three copies of it.
 """
 
 from __future__ import annotations

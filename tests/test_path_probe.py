@@ -1,6 +1,5 @@
 """common/control/path_probe.py and the ``identify`` stage of common/control/control_mode.py: a
-secondary path
-no model gives, measured from the response to the probe, then controlled."""
+secondary path no model gives, measured from the response to the probe, then controlled."""
 
 from __future__ import annotations
 

@@ -1,7 +1,6 @@
 """The monitor's tooth-fault judgement (common/monitoring/tooth_fault_policy.py) and flag hysteresis
 (common/monitoring/alert_flags.py), without a bus: learning gate, control-transient allowance,
-evidence
-and alarm thresholds, hysteresis, and the command history the ringing comes from."""
+evidence and alarm thresholds, hysteresis, and the command history the ringing comes from."""
 
 from __future__ import annotations
 

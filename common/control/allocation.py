@@ -10,8 +10,7 @@ line of action (pressure angle ``φ``, rad, acting at the pitch radius ``r0``, m
 Allocation (eq. 3.8 with ``P0 = ΔF``): for a commanded secondary force ``ΔF`` the actuators give
 ``F = −ΔF·A⁻¹R``, so that ``A·F = −ΔF·R`` (eqs 3.1–3.4): they cancel at O the force and torque of
 a line-of-action fluctuation ``ΔF``. The geometry itself (``A``, ``R``, the residuals and the
-plant's inverse) is
-:mod:`meshguard.common.model.actuators`.
+plant's inverse) is :mod:`meshguard.common.model.actuators`.
 
 Waveforms over a revolution are harmonic series in shaft order n with complex coefficients
 ``C_n = w_n − j v_n``: ``ΔF(θ) = Σ_n [w_n cos nθ + v_n sin nθ] = Re Σ_n C_n e^{jnθ}`` (eq. 4.4).

@@ -5,8 +5,7 @@ complex coefficients on ``e^{+jnθ}``: the error ``ε(θ) = Σ_n [α_n cos nθ +
 (eq. 4.2) has ``E_n = α_n − jβ_n``; the command ``ΔF(θ) = Σ_n [w_n cos nθ + v_n sin nθ]``
 (eq. 4.4) has ``C_n = w_n − jv_n`` (N), synthesised by
 :func:`meshguard.common.control.allocation.harmonic_waveform`. One revolution is ``spr`` samples,
-sample k at
-``θ = θ_start + 2πk/spr``.
+sample k at ``θ = θ_start + 2πk/spr``.
 
 Secondary path. Per order, ``E_n = G_n C_n + D_n`` with ``D_n`` the disturbance
 (:func:`model_secondary_path` gives an LTI model of ``G_n``).
@@ -132,8 +131,8 @@ def model_secondary_path(orders: ArrayLike, *, mass_kg: float, damping_ratio: fl
 
     ``measurement="bandlimited"``: the drive is reconstructed band-limited between samples
     (what :class:`meshguard.common.model.gear_plant.GearPlant` does), so the order-n force is the
-    command
-    itself and ``G = −ω²/(k0 − mω² + jcω)``, read at the samples or in continuous time alike.
+    command itself and ``G = −ω²/(k0 − mω² + jcω)``, read at the samples or in continuous time
+    alike.
 
     ``measurement="continuous"``: a zero-order-held drive, the order-n coefficient of the
     continuous-time ``x''(t)``, ``G = −ω²/(k0 − mω² + jcω) · sinc(ωh/2) e^{−jωh/2}``.

@@ -2,8 +2,7 @@ r"""Identify an unknown secondary path before controlling: a probe command, then
 
 With the report's three tangential sensors the controller knows its secondary path from the
 gear model (:func:`meshguard.common.control.harmonic_control.model_secondary_path`). With any other
-error
-channel (a housing accelerometer, one sensor on the gear) it does not: the path from the
+error channel (a housing accelerometer, one sensor on the gear) it does not: the path from the
 actuator command to that channel goes through the housing, the bearings and the sensor, and
 no model of them is given. So the controller first *measures* it, per controlled order n,
 from the steady-state response ``E_n = G_n C_n + D_n`` (report §4, eq. 4.2 and 4.4
@@ -27,8 +26,7 @@ conventions: complex coefficients, C in N, E in the channel's unit):
 
 After the probe the adaptive law starts from ``Ĝ`` with its own recursive identification on
 (:class:`meshguard.common.control.harmonic_control.HarmonicController` ``identify=True``), which
-tracks what the
-probe got slightly wrong.
+tracks what the probe got slightly wrong.
 """
 
 from __future__ import annotations

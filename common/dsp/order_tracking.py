@@ -65,8 +65,7 @@ per revolution, mesh order 16, noise at 30 % of the mesh amplitude):
   tacho spline and the anti-alias filter see the whole signal): a replay computes the angle
   domain once and publishes it block by block. A live stream goes through
   :mod:`meshguard.common.dsp.order_stream`, which runs these functions on overlapping windows and
-  carries
-  the angle from one to the next. Throughput: ``bench/daq_speed.py``.
+  carries the angle from one to the next. Throughput: ``bench/daq_speed.py``.
 
 Exceptions::
 

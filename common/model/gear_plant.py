@@ -8,8 +8,7 @@ Forces on the gear. The secondary force ``ΔF`` of eq. 2.10 comes from the three
 actuators: the plant turns the actuator forces it is given back into the equivalent force along
 the line of action through the geometry of eqs 3.1–3.3
 (:func:`meshguard.common.model.actuators.equivalent_secondary_force`). Between samples the force
-is the
-band-limited (trigonometric) interpolant of the revolution's samples — an actuator behind an
+is the band-limited (trigonometric) interpolant of the revolution's samples — an actuator behind an
 ideal reconstruction filter. (A zero-order hold would put most of its error into the plant's
 high-frequency gain, which sampling folds back onto the mesh orders: the controller would
 then converge to a force that cancels the samples, not the vibration.)

@@ -1,6 +1,5 @@
 """Flags → alerts: one :class:`~meshguard.common.monitoring.fault_detection.Hysteresis` per alert
-kind, as an
-immutable state.
+kind, as an immutable state.
 
 The monitor turns per-revolution flags of the other services (``control_diverged`` from the
 controller's state, ``actuator_saturation`` and ``watchdog`` from the allocator's) and of its

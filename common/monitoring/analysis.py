@@ -5,14 +5,12 @@ starting at shaft angle 0 of that revolution) and returns the time-frequency ima
 angle × shaft order), the fault location and the indicators the monitor service publishes.
 
 The TFDs (``meshguard.common.dsp.tfd``, eqs 5.3–5.8) run on the latest revolution extended by the
-lag
-half-window on both sides, circularly within the window of whole revolutions — in steady state
+lag half-window on both sides, circularly within the window of whole revolutions — in steady state
 a revolution repeats, so this removes the edge truncation of the lag — and only the columns
 inside the revolution are kept. The residual (mesh harmonics and shaft orders 0–3 removed:
 ``meshguard.common.dsp.gear_metrics.residual_mask``, the condition indicators' residual too)
-carries a tooth
-fault's ringing. The fault is located (``meshguard.common.monitoring.fault_detection.locate``) from
-the
+carries a tooth fault's ringing. The fault is located
+(``meshguard.common.monitoring.fault_detection.locate``) from the
 residual's pseudo-WVD time marginal — the local power |z[n]|² of its analytic signal, at
 every sample — and, as a cross-check, from the SWT's energy in the band around the natural
 frequency.

@@ -6,8 +6,7 @@ look for that in the residual signal (mesh harmonics and shaft orders 0–3 remo
 ``meshguard.common.dsp.gear_metrics.residual_mask``), whose instantaneous power along the
 revolution comes from a
 time-frequency distribution's time marginal (``meshguard.common.dsp.tfd``; for the pseudo-WVD it is
-the
-lag-windowed local power).
+the lag-windowed local power).
 
 Location. The power of a free ringing decays as ``exp(−2ζω_n t)``, so the power profile is
 the excitation smeared by that one-sided exponential. :func:`ringing_compensated` undoes the

@@ -16,14 +16,13 @@ each one is compared with what the healthy gear gave:
 * **Baseline file** (:meth:`Baseline.to_json`): JSON, format ``meshguard.indicator_baseline``
   version 1. It may also carry the tooth-fault detector's residual baseline
   (:class:`meshguard.common.monitoring.fault_detection.Baseline`) in an optional ``tooth_fault``
-  section, with the
-  signal it was learned on; a file without it (as ``meshguard baseline learn`` writes) is
-  read as before. A tooth-fault-only file of an earlier MeshGuard is refused with one line.
+  section, with the signal it was learned on; a file without it (as ``meshguard baseline learn``
+  writes) is read as before. A tooth-fault-only file of an earlier MeshGuard is refused with one
+  line.
 * **Judgement** (:class:`ExcursionJudge`, state in / state out like
   :class:`meshguard.common.control.harmonic_control.HarmonicController`): a value is *out* when it
-  is more than
-  ``scale_units`` scales from the median **and** more than ``min_ratio`` times (or less than
-  ``1 / min_ratio`` times) the median. An ``indicator_excursion`` is raised after
+  is more than ``scale_units`` scales from the median **and** more than ``min_ratio`` times (or less
+  than ``1 / min_ratio`` times) the median. An ``indicator_excursion`` is raised after
   ``raise_revs`` consecutive revolutions out, and cleared (``indicator_excursion_cleared``)
   after ``clear_revs`` consecutive revolutions back within ``clear_scale_units`` scales.
   ``raise_revs`` should exceed ``tsa_revs``: one bad revolution sits in ``tsa_revs``

@@ -2,9 +2,8 @@
 
 The monitor judges two things against a baseline of the healthy gear: the condition
 indicators (:class:`meshguard.common.monitoring.indicator_baseline.Baseline`) and the tooth-fault
-residual
-(:class:`meshguard.common.monitoring.fault_detection.Baseline`). Both travel in one file (the
-indicator baseline
+residual (:class:`meshguard.common.monitoring.fault_detection.Baseline`). Both travel in one file
+(the indicator baseline
 format with its optional ``tooth_fault`` section). :func:`choose_baseline` decides, from what
 exists, which one each part uses:
 
@@ -56,8 +55,7 @@ class BaselineChoice:
 def check_compatible(baseline: ib.Baseline, *, teeth: int, samples_per_rev: int,
                      tsa_revs: int) -> None:
     """:class:`~meshguard.common.monitoring.indicator_baseline.BaselineError` unless ``baseline``
-    was learned with
-    this analysis (mesh order, samples per revolution, revolutions per TSA)."""
+    was learned with this analysis (mesh order, samples per revolution, revolutions per TSA)."""
     for name, theirs, ours, key in (
             ("teeth", baseline.teeth, teeth, "gear.teeth"),
             ("samples_per_rev", baseline.samples_per_rev, samples_per_rev,

@@ -6,8 +6,7 @@ monitor analyses *signals*, each one revolution-synchronous 1-D series:
 
 * ``fused`` (:data:`FUSED`): the report's torsional mesh acceleration (§3,
   :func:`meshguard.common.model.sensors.mesh_acceleration`, m/s²), when the layout has the three
-  tangential
-  sensors 120° apart (:meth:`SensorLayout.fusion_rows`);
+  tangential sensors 120° apart (:meth:`SensorLayout.fusion_rows`);
 * a channel by its ``sensor_info`` name: that row as it is (its own unit).
 
 ``monitor.channels`` names them (``fused`` and/or channel names); empty means ``fused`` when
@@ -16,8 +15,7 @@ detector and the TFD images run on -- is ``fused`` when it is analysed, else the
 named.
 
 :func:`meshguard.common.monitoring.indicator_baseline.signal_indicators` computes every signal's
-condition
-indicators on the time-synchronous average (TSA) of its last ``K`` revolutions;
+condition indicators on the time-synchronous average (TSA) of its last ``K`` revolutions;
 :func:`metric_values` names
 them for ``monitor/metrics``: ``<indicator>@<signal>`` for every signal, and the primary's
 under the plain indicator names too (what a one-signal dashboard draws). :func:`audible`

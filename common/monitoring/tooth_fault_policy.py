@@ -3,9 +3,8 @@ control-transient allowance, evidence and alarm thresholds, hysteresis.
 
 Per analysed revolution the monitor service hands :meth:`ToothFaultPolicy.update` the
 residual's rms (``meshguard.common.monitoring.analysis.analyse_revolution``) and the step of the
-control command
-applied at the start of that revolution (:meth:`CommandHistory.step_n`); it returns the new
-state and a :class:`ToothVerdict`.
+control command applied at the start of that revolution (:meth:`CommandHistory.step_n`); it returns
+the new state and a :class:`ToothVerdict`.
 
 Control transients. A revolution in which the applied command stepped rings the mesh at its
 natural frequency from 0°, like a crack's edge would. The policy predicts that ringing's rms
@@ -26,8 +25,7 @@ and above the floor (``Baseline.exceeds``). The ratio of the residual rms to the
 (never below the floor: a noise-free simulation's baseline is round-off) grades a raised
 alert: ``alarm`` from ``alarm_ratio``, ``warning`` below.
 :class:`~meshguard.common.monitoring.fault_detection.Hysteresis` raises on the first revolution of
-evidence and
-clears after ``clear_revs`` quiet judged ones.
+evidence and clears after ``clear_revs`` quiet judged ones.
 """
 
 from __future__ import annotations

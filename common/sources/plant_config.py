@@ -2,8 +2,7 @@
 ``[gear]``, ``[stiffness]``, ``[plant]``, ``[sensors]`` and ``[integrator]`` sections become the
 explicit, SI-named parameters of :class:`meshguard.common.model.gear_plant.GearPlant` and
 :func:`meshguard.common.model.stiffness.for_scenario` (used by the plant service, ``meshguard
-sim``, the
-report's figures and the sensor-node adapter)."""
+sim``, the report's figures and the sensor-node adapter)."""
 
 from __future__ import annotations
 

@@ -2,15 +2,13 @@
 reduced to what the controller and the monitor need.
 
 The report's fusion (§3, :func:`meshguard.common.model.sensors.mesh_acceleration`) needs three
-accelerometers
-tangential on the gear at 120° from each other: their mean holds the torsional acceleration
-alone (centre motion and gravity cancel at every shaft angle). A bench may have them (the
-simulated plant does) or not (a gearbox with housing accelerometers only, as the SpectraQuest
+accelerometers tangential on the gear at 120° from each other: their mean holds the torsional
+acceleration alone (centre motion and gravity cancel at every shaft angle). A bench may have them
+(the simulated plant does) or not (a gearbox with housing accelerometers only, as the SpectraQuest
 recordings); then a consumer reads one *configured* channel, by name.
 
 Pure: built from a :class:`~meshguard.common.wire.messages.SensorInfo` (or the plant's default
-channels when
-none was answered yet), no I/O.
+channels when none was answered yet), no I/O.
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@ wrappers: what they decide (volts, the watchdog's judgement, the order tracking)
 ``common/``. Each package is imported only when its source is chosen (:func:`import_extra`).
 
 Opening failures are :class:`~meshguard.common.sources.live_daq.LiveSourceError` (a ``ValueError``:
-the
-command prints one line and exits 2): :class:`MissingExtraError` when the package is not
+the command prints one line and exits 2): :class:`MissingExtraError` when the package is not
 installed (naming the extra), :class:`DeviceUnavailableError` when the device, its driver
 (NI-DAQmx, PortAudio) or the asked rate or channels are not there (naming what was found).
 Failures while running are :class:`~meshguard.common.sources.live_node.DeviceError` (one line, exit
