@@ -300,11 +300,23 @@ def _validate_section(name: str, section: Any) -> None:
         if "choices" in f.metadata and value not in f.metadata["choices"]:
             raise ConfigError(f"{key} = {value!r}: must be one of {f.metadata['choices']}")
         if "range" in f.metadata:
-            lo, hi = f.metadata["range"]
-            values = value if isinstance(value, tuple) else (value,)
-            for v in values:
-                if not (lo <= v <= hi) or (isinstance(v, float) and not math.isfinite(v)):
-                    raise ConfigError(f"{key} = {value!r}: allowed range is [{lo}, {hi}]")
+            for v in value if isinstance(value, tuple) else (value,):
+                check_range(key, v, *f.metadata["range"], shown=value)
+
+
+def check_range(key: str, value: float, lo: float, hi: float, *, shown: Any = None) -> None:
+    """The one range check, for the TOML's keys and the command line's options alike:
+    :class:`ConfigError` naming ``key``, the value (``shown``, default ``value``) and the
+    inclusive range ``[lo, hi]`` unless ``lo ≤ value ≤ hi`` and finite.
+
+    >>> check_range("--revs", 0, 1, 10**9)
+    Traceback (most recent call last):
+    ...
+    meshguard.common.config.ConfigError: --revs = 0: allowed range is [1, 1000000000]
+    """
+    if not (lo <= value <= hi) or (isinstance(value, float) and not math.isfinite(value)):
+        raise ConfigError(f"{key} = {value if shown is None else shown!r}: allowed range is "
+                          f"[{lo}, {hi}]")
 
 
 _TYPES: dict[str, type | tuple[type, ...]] = {
@@ -437,6 +449,7 @@ __all__ = [
     "PlantConfig",
     "SensorConfig",
     "StiffnessConfig",
+    "check_range",
     "from_mapping",
     "load",
     "override",

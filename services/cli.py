@@ -45,6 +45,7 @@ from meshguard.services.daq_options import add_daq_options, daq_argv
 from meshguard.services.options import (
     absolute,
     add_deployment_options,
+    check_options,
     config_and_rig_selector,
     credentials_dir,
     load_config,
@@ -290,8 +291,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from meshguard.common.sources.plant_config import simulate_config
 
     cfg = load_config(args)
-    if args.revs < 1:
-        raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
     if args.out and not os.path.isdir(os.path.dirname(args.out) or "."):
         raise ConfigError(f"--out {args.out}: no directory {os.path.dirname(args.out)!r}")
     result = simulate_config(cfg, args.revs, ideal_control=args.control == "ideal")
@@ -329,10 +328,6 @@ def run_plant(args: argparse.Namespace) -> int:
     from meshguard.services.runtime import serve, setup_logging
 
     cfg = load_config(args)
-    if args.revs is not None and args.revs < 1:
-        raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
-    if args.speed < 0:
-        raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     setup_logging("plant")
     opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
     creds = credentials_dir(args)
@@ -421,8 +416,6 @@ def cmd_echo(args: argparse.Namespace) -> int:
     from meshguard.services import echo
 
     cfg, rig = config_and_rig_selector(args, default=None)
-    if args.count is not None and args.count < 1:
-        raise ConfigError(f"--count {args.count}: must be ≥ 1")
     return _with_stop(lambda stop: echo.run(cfg.bus.router_endpoint, args.key, rig,
                                             count=args.count, timeout=args.timeout,
                                             full=args.full, stop=stop,
@@ -450,12 +443,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     from meshguard.services.runtime import setup_logging
 
     cfg = load_config(args)
-    if args.revs is not None and args.revs < 1:
-        raise ConfigError(f"--revs {args.revs}: must be ≥ 1")
-    if args.speed < 0:
-        raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
-    if args.rigs is not None and (args.rigs < 1 or args.rig):
-        raise ConfigError(f"--rigs {args.rigs}: must be ≥ 1, and not with --rig")
+    if args.rigs is not None and args.rig:
+        raise ConfigError(f"--rigs {args.rigs}: not with --rig (the rigs are rig1 … rigN)")
     state = state_dir(args)
     common = ["--router", cfg.bus.router_endpoint, "--state-dir", str(state),
               *(["--config", str(absolute(args.config))] if args.config else [])]
@@ -549,6 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     setproctitle.setproctitle(process_title(args))
     handler: Handler = args.handler
     try:
+        check_options(args)
         return handler(args)
     except MeshGuardError as exc:  # one line; 2: wrong input, 1: at run time (errors.py)
         print(f"meshguard {args.command}: error: {exc}", file=sys.stderr)

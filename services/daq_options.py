@@ -98,11 +98,6 @@ def replay_from_args(args: argparse.Namespace, cfg: Config) -> ReplayNode:
     both ``ValueError``, with one line)."""
     from meshguard.common.sources.sensor_node import Tracking, open_replay
 
-    if args.pulses_per_rev < 1:
-        raise OptionError(f"--pulses-per-rev {args.pulses_per_rev}: must be ≥ 1")
-    speed = getattr(args, "speed", 1.0)
-    if not (math.isfinite(speed) and speed >= 0):
-        raise OptionError(f"--speed {speed}: must be ≥ 0 (0 = as fast as consumers take it)")
     low, high = _speed_range(args, cfg)
     tracking = Tracking(mode=args.order_tracking,
                         nominal_speed_rpm=args.shaft_rpm or cfg.gear.speed_rpm,
@@ -150,8 +145,6 @@ def live_from_args(args: argparse.Namespace, cfg: Config, *,
                         ("--end-s", args.end_s)):
         if value not in (None, False):
             raise OptionError(f"{flag} is for recordings, not the live source {args.source}")
-    if args.pulses_per_rev < 1:
-        raise OptionError(f"--pulses-per-rev {args.pulses_per_rev}: must be ≥ 1")
     if cfg.daq.drive_n_per_v == 0:
         raise OptionError("daq.drive_n_per_v = 0: the amplifier gain must not be 0")
     tacho = args.tacho_channel if args.order_tracking == "tacho" else None

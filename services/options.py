@@ -58,6 +58,22 @@ def add_deployment_options(p: argparse.ArgumentParser, *,
     add_state_options(p)
 
 
+OPTION_RANGES: dict[str, tuple[float, float]] = {
+    "revs": (1, 10**9), "count": (1, 10**9), "rigs": (1, 1000), "pulses_per_rev": (1, 10**4),
+    "speed": (0.0, 1e4),  # × real time; 0 = unpaced
+}
+"""The allowed range of every numeric option that has one, by its ``dest``."""
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """:class:`ConfigError` for the first option of ``args`` out of its range
+    (:data:`OPTION_RANGES`, checked like the TOML's keys: ``config.check_range``)."""
+    for dest, (lo, hi) in OPTION_RANGES.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            config_mod.check_range("--" + dest.replace("_", "-"), value, lo, hi)
+
+
 def absolute(path: str | Path) -> Path:
     """``path`` against the working directory (no symlinks resolved, ``~`` expanded)."""
     return Path(os.path.abspath(Path(path).expanduser()))

@@ -50,7 +50,6 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["sim", "--revs", "0"], "--revs 0: must be ≥ 1"),
     (["sim", "--noise", "-1"], "sensors.noise_rms_m_per_s2 = -1.0: allowed range"),
     (["sim", "--config", "/nonexistent.toml"], "cannot read config file"),
     (["echo", "sensor/accel", "--rig", "Bad!"], "rig id 'Bad!'"),
@@ -63,7 +62,10 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     (["echo", "sensor/accel", "--timeout", "-3"], "must be a finite number of seconds > 0"),
     (["alerts", "--history", "--timeout", "0"], "must be a finite number of seconds > 0"),
     (["sim", "--out", "/missing/dir/x.npz"], "--out /missing/dir/x.npz: no directory"),
-    (["up", "--rigs", "0"], "--rigs 0: must be ≥ 1"),
+    (["up", "--rigs", "0"], "--rigs = 0: allowed range is [1, 1000]"),
+    (["run", "plant", "--speed", "-1"], "--speed = -1.0: allowed range is [0.0, 10000.0]"),
+    (["run", "plant", "--speed", "nan"], "--speed = nan: allowed range"),
+    (["sim", "--revs", "0"], "--revs = 0: allowed range is [1, 1000000000]"),
     (["up", "--rigs", "2", "--rig", "bench"], "not with --rig"),
     (["up", "--source", "csv:x.csv", "--revs", "5", "--seed", "0"],
      "--seed, --revs: options of the simulated plant, not of --source"),

@@ -74,7 +74,7 @@ def test_a_plug_in_command_registers_itself_and_its_exit_code_is_returned(
 def test_a_config_error_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["sim", "--revs", "0"]) == 2
     err = capsys.readouterr().err
-    assert err == "meshguard sim: error: --revs 0: must be ≥ 1\n"
+    assert err == "meshguard sim: error: --revs = 0: allowed range is [1, 1000000000]\n"
 
 
 def test_a_bad_stiffness_table_is_a_config_error(tmp_path: Path,
