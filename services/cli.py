@@ -196,8 +196,7 @@ def _add_up(sub: Subparsers) -> None:
                     "sensor nodes are done (after --revs, or at the end of --source) and the\n"
                     "others have drained, or on Ctrl-C/SIGTERM (exit 0).\n"
                     "Exit 2 with one line: bad options, a taken port, or a child refusing its\n"
-                    "configuration. Exit 1: the router could not start (its log says why) or a\n"
-                    "child kept dying.")
+                    "configuration. Exit 1: the router could not start (its log says why).")
     add_deployment_options(up, router_help="endpoint of the router up starts, which every "
                                            "child connects to")
     _model_options(up)

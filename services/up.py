@@ -22,8 +22,8 @@ printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can
   the dashboard's and the exporter's HTTP ports. A port taken while a dead router waits for
   its restart ends the run (exit 1).
 - Every child, the router included, is restarted when it dies, after an exponential back-off
-  (:class:`RestartPolicy`); the reason (exit status or signal) is logged. A child that dies
-  more than ``per_minute`` times in a minute ends the run (exit 1); a child that exits with
+  (:class:`RestartPolicy`, up to 30 s between tries, never giving up); the reason (exit
+  status or signal) and the delay are logged at each death. A child that exits with
   status 2 (its options or configuration are wrong: it said why on stderr) is not restarted,
   it ends the run (exit 2). The services reconnect to a restarted router by themselves.
 - The children die with ``up``, even on ``kill -9`` (own process group, parent-death signal:
@@ -48,7 +48,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -76,21 +76,19 @@ BAD_CONFIG = 2  # a child's exit status for wrong options or configuration (serv
 
 @dataclass(frozen=True)
 class RestartPolicy:
-    """When to restart a child that died: ``initial_s`` after the first death in a minute,
-    doubling with each further one up to ``max_s``; never after ``per_minute`` restarts in
-    the last 60 s."""
+    """When to restart a child that died: ``initial_s`` after a death that followed at least
+    ``stable_s`` of running, doubling with each further quick death up to ``max_s``; never
+    giving up (only exit status 2, a refused configuration, is not restarted)."""
 
     initial_s: float = 0.25
     max_s: float = 30.0
-    per_minute: int = 10
+    stable_s: float = 60.0
 
-    def delay_s(self, restarts: Sequence[float], now: float) -> float | None:
-        """Seconds to wait before the next restart, given the (monotonic) times of the
-        earlier ones; None: give up."""
-        recent = sum(now - t < 60.0 for t in restarts)
-        if recent >= self.per_minute:
-            return None
-        return min(self.initial_s * 2.0**recent, self.max_s)
+    def next(self, quick_deaths: int, uptime_s: float) -> tuple[float, int]:
+        """``(seconds to wait before restarting, quick deaths counted after this one)`` for a
+        child that died after running ``uptime_s`` seconds, ``quick_deaths`` before it."""
+        streak = 0 if uptime_s >= self.stable_s else quick_deaths
+        return min(self.initial_s * 2.0**min(streak, 64), self.max_s), streak + 1
 
 
 @dataclass
@@ -100,7 +98,8 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
     shows: str | None = None  # a web service: the rig it shows first (and holds its token on)
-    restarts: list[float] = field(default_factory=list)
+    started_at: float = 0.0  # monotonic
+    quick_deaths: int = 0  # deaths in a row, each soon after its start (RestartPolicy)
     restart_at: float | None = None
     done: bool = False  # finished by itself with status 0 (a sensor node at its end)
 
@@ -115,6 +114,7 @@ class Child:
 
     def start(self) -> None:
         self.proc = procs.start(self.argv)
+        self.started_at = time.monotonic()
         self.restart_at = None
 
 
@@ -136,8 +136,8 @@ class Supervisor:
 
     def step(self, now: float) -> int | None:
         """Restart children that are due, schedule restarts for those that died; an exit code
-        once the run is over (every sensor node done: 0; a child restarted too often: 1; a
-        child that refused its configuration: 2)."""
+        once the run is over (every sensor node done: 0; a port taken while the router was
+        down: 1; a child that refused its configuration: 2)."""
         for child in self.children:
             if child.done or child.proc is None:
                 continue
@@ -147,7 +147,6 @@ class Supervisor:
                         log.error("port %d was taken while the router was down; stopping "
                                   "rather than joining a foreign bus", self.port[1])
                         return 1
-                    child.restarts.append(now)
                     child.start()
                     log.info("%s restarted (pid %d)", child.label, child.proc.pid)
                 continue
@@ -163,13 +162,11 @@ class Supervisor:
                 log.error("%s refused its options or configuration (exit status 2, its "
                           "error is above); not restarting it", child.label)
                 return BAD_CONFIG
-            delay = self.policy.delay_s(child.restarts, now)
-            if delay is None:
-                log.error("%s died (%s) after %d restarts within a minute; giving up",
-                          child.label, procs.exit_reason(code), self.policy.per_minute)
-                return 1
-            log.warning("%s died (%s); restarting in %g s", child.label,
-                        procs.exit_reason(code), delay)
+            delay, child.quick_deaths = self.policy.next(child.quick_deaths,
+                                                         now - child.started_at)
+            log.warning("%s died (%s); restarting in %g s (it ran %.1f s; death %d in a row)",
+                        child.label, procs.exit_reason(code), delay, now - child.started_at,
+                        child.quick_deaths)
             child.restart_at = now + delay
         nodes = self.sensor_nodes
         if nodes and all(c.done for c in nodes):

@@ -93,17 +93,16 @@ def test_status_without_a_router_says_so() -> None:
     assert "no router at" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_restart_policy_backs_off_exponentially_and_gives_up() -> None:
-    policy = RestartPolicy(initial_s=0.25, max_s=2.0, per_minute=6)
-    restarts: list[float] = []
-    delays = []
-    for now in (100.0, 101.0, 102.0, 103.0, 104.0, 105.0):
-        delays.append(policy.delay_s(restarts, now))
-        restarts.append(now)
-    assert delays == [0.25, 0.5, 1.0, 2.0, 2.0, 2.0]
-    assert policy.delay_s(restarts, 106.0) is None  # 6 restarts in the last minute
-    assert policy.delay_s(restarts, 200.0) == 0.25  # a minute later: the count starts over
-    assert policy.delay_s(restarts, 164.5) == 0.5  # only the restart at 105 s still counts
+def test_restart_policy_backs_off_exponentially_and_never_gives_up() -> None:
+    policy = RestartPolicy(initial_s=0.25, max_s=2.0, stable_s=60.0)
+    deaths, delays = 0, []
+    for _ in range(1000):  # a child that dies at once, for ever
+        delay, deaths = policy.next(deaths, uptime_s=0.1)
+        delays.append(delay)
+    assert delays[:6] == [0.25, 0.5, 1.0, 2.0, 2.0, 2.0] and set(delays[6:]) == {2.0}
+    assert deaths == 1000
+    assert policy.next(deaths, uptime_s=60.0) == (0.25, 1)  # it ran a minute: afresh
+    assert policy.next(3, uptime_s=59.9) == (2.0, 4)
 
 
 def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None:
