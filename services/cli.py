@@ -331,7 +331,7 @@ def run_plant(args: argparse.Namespace) -> int:
     opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
     creds = credentials_dir(args)
     return serve("plant", cfg.bus.router_endpoint, creds,
-                 lambda stop: run_service(cfg, opts, stop, creds))
+                 lambda stop: run_service(cfg, opts, stop, creds), rig=cfg.rig)
 
 
 def run_daq(args: argparse.Namespace) -> int:
@@ -356,7 +356,7 @@ def run_daq(args: argparse.Namespace) -> int:
         creds = credentials_dir(args)
         return serve("daq", cfg.bus.router_endpoint, creds,  # live: the device paces
                      lambda stop: run_service(cfg, node, 0.0 if live else args.speed, stop,
-                                              creds))
+                                              creds), rig=cfg.rig)
 
 
 def run_allocator(args: argparse.Namespace) -> int:
@@ -388,7 +388,7 @@ def _run_service(name: str, run_service: Callable[[Config, Any, Path], int],
     creds = credentials_dir(args)
     setup_logging(name)
     return serve(name, cfg.bus.router_endpoint, creds,
-                 lambda stop: run_service(cfg, stop, creds))
+                 lambda stop: run_service(cfg, stop, creds), rig=cfg.rig)
 
 
 def run_web(args: argparse.Namespace) -> int:

@@ -14,14 +14,17 @@ DESCRIPTION = """\
 Make a fresh credential set in DIR (mode 0700, files 0600): a random password for each
 identity the router's access control knows (sensor, allocator, controller, monitor, viewer,
 mesh) in DIR/<identity>.json, and the router's user:password dictionary DIR/router-users.txt.
-With --tls also a throw-away CA (DIR/ca.pem, DIR/ca-key.pem) and, signed by it, the router's
-certificate (valid for each --tls-host) and one client certificate per identity, made with
-openssl. Copy to each host only the files its services need (docs/deploy.md); keep
-ca-key.pem on no host."""
+With --rigs the service identities are made per rig instead, DIR/<rig>/<identity>.json, and
+the router started on DIR lets each touch only its own rig's keys: a stolen rig1 sensor
+identity cannot publish for rig2. With --tls also a throw-away CA (DIR/ca.pem,
+DIR/ca-key.pem) and, signed by it, the router's certificate (valid for each --tls-host) and
+one client certificate per identity, made with openssl. Copy to each host only the files
+its services need (docs/deploy.md); keep ca-key.pem on no host."""
 
 EPILOG = """\
 examples:
   meshguard credentials init ./creds
+  meshguard credentials init ./creds --rigs rig1,rig2     # each rig's services bound to it
   meshguard credentials init /etc/meshguard/credentials --tls --tls-host bench-pc \\
       --tls-host 192.168.1.10
   meshguard router --credentials ./creds &
@@ -43,6 +46,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     init.add_argument("--tls-host", metavar="NAME", action="append",
                       help="a host name or IP address clients use to reach the router; "
                            "repeatable (default: localhost and 127.0.0.1)")
+    init.add_argument("--rigs", dest="bound_rigs", metavar="RIG1,RIG2",
+                      help="bind the service identities to these rigs: DIR/<rig>/<identity>.json "
+                           "for sensor, allocator, controller and monitor, each allowed only its "
+                           "own rig's keys (the viewer and the mesh stay fleet-wide)")
     init.add_argument("--force", action="store_true", help="replace an existing set")
     p.set_defaults(handler=run)
 
@@ -54,10 +61,12 @@ def run(args: argparse.Namespace) -> int:
         print("meshguard credentials: error: --tls-host needs --tls", file=sys.stderr)
         return 2
     try:
-        made = credentials.init(args.dir, tls=args.tls, hosts=hosts, force=args.force)
+        rigs = [r.strip() for r in args.bound_rigs.split(",")] if args.bound_rigs else []
+        made = credentials.init(args.dir, tls=args.tls, hosts=hosts, force=args.force,
+                                rigs=rigs)
     except ConfigError as exc:
         print(f"meshguard credentials: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {len(made)} files to {args.dir}: "
-          + ", ".join(sorted(p.name for p in made)))
+          + ", ".join(sorted(str(p.relative_to(args.dir)) for p in made)))
     return 0

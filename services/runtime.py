@@ -56,7 +56,8 @@ def graceful_stop(on_force: Callable[[], None] | None = None) -> Iterator[thread
 
 
 def wait_for_router(endpoint: str, service: str, credentials: Path, stop: threading.Event, *,
-                    log: logging.Logger, timeout_s: float = ROUTER_WAIT_S) -> None:
+                    log: logging.Logger, timeout_s: float = ROUTER_WAIT_S,
+                    rig: str | None = None) -> None:
     """Return once the router at ``endpoint`` lets ``service``'s identity (from the credential
     directory ``credentials``) in, logging "waiting for router at …" if it does not at once;
     :class:`RouterUnavailable` after ``timeout_s``, or when ``stop`` is set
@@ -64,14 +65,15 @@ def wait_for_router(endpoint: str, service: str, credentials: Path, stop: thread
     :class:`~meshguard.common.transport.credentials.CredentialsError` naming the
     file when the identity is missing."""
     with open_session_as(service, endpoint, credentials, timeout_s=timeout_s, stop=stop,
-                         log=log):
+                         log=log, rig=rig):
         pass
 
 
 def serve(service: str, endpoint: str, credentials: Path,
-          body: Callable[[threading.Event], int], *, router_wait_s: float = ROUTER_WAIT_S
-          ) -> int:
-    """Run a service: signal handling, wait for the router, then ``body(stop)``.
+          body: Callable[[threading.Event], int], *, router_wait_s: float = ROUTER_WAIT_S,
+          rig: str | None = None) -> int:
+    """Run a service (of ``rig``, whose identity it takes where the credential set binds
+    identities to rigs): signal handling, wait for the router, then ``body(stop)``.
 
     Exit code: ``body``'s; 1 with one error line when no router answers within
     ``router_wait_s``; 0 when stopped while waiting (before ``body`` or in it).
@@ -80,7 +82,7 @@ def serve(service: str, endpoint: str, credentials: Path,
     with graceful_stop() as stop:
         try:
             wait_for_router(endpoint, service, credentials, stop, log=log,
-                            timeout_s=router_wait_s)
+                            timeout_s=router_wait_s, rig=rig)
             return body(stop)
         except ConnectInterrupted:
             log.info("stopped before the router answered")

@@ -231,7 +231,7 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
             raise ConfigError(f"the {service}'s port {web_port} is taken; choose another with "
                               f"--{service}-port PORT, or leave it out with --no-{service}")
     credentials = Path(credentials).resolve()
-    credentials_mod.init_for_run(credentials)
+    credentials_mod.init_for_run(credentials, rigs)
     print(f"state: {Path(state_dir).resolve()}", flush=True)
     print(f"credentials: {credentials}", flush=True)
     router, services = plan(endpoint, rigs, service_argv, credentials)

@@ -40,6 +40,18 @@ def creds(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 @pytest.fixture
+def own_deployment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A state directory of this test's own (``$MESHGUARD_STATE_DIR``, no
+    ``$MESHGUARD_CREDENTIALS``) for the ``meshguard up`` it runs and the commands it runs
+    beside: up makes its run's credential set there, its service identities bound to its
+    rigs, instead of replacing the session's. Returns that set's directory."""
+    state = tmp_path / "state"
+    monkeypatch.delenv(credentials.DIRECTORY_ENV, raising=False)
+    monkeypatch.setenv("MESHGUARD_STATE_DIR", str(state))
+    return state / credentials.STATE_SUBDIR
+
+
+@pytest.fixture
 def router(creds: Path) -> Iterator[str]:
     """An in-process router with the shipped access-control policy (deploy/router.json5) and
     the session's credentials; yields its endpoint."""

@@ -108,7 +108,7 @@ class Up:
 
 
 @pytest.fixture
-def up_run(tmp_path: Path) -> Iterator[Callable[..., Up]]:
+def up_run(tmp_path: Path, own_deployment: Path) -> Iterator[Callable[..., Up]]:
     runs: list[Up] = []
 
     def start(*args: str) -> Up:
@@ -231,13 +231,14 @@ def check_watchdog(bus: Traffic, t_kill: float, watchdog_revs: int) -> None:
           20, "commands realised again after the controller's restart")
 
 
-def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up], creds: Path) -> None:
+def test_kill_9_of_each_child_under_up(up_run: Callable[..., Up], own_deployment: Path
+                                       ) -> None:
     """During a closed-loop run, kill -9 each service in turn: back within 3 s (liveliness);
     the controller killed → a zero drive within watchdog_revs + 1 revolutions, commands again
     after its restart; the router killed → restarted, data flows within 3 s of its return."""
     up = up_run("--speed", "1")
     router_pid = up.wait_up({"router", *SERVICES})["router"]
-    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session:
+    with zenoh.open(client_config_for(own_deployment, "viewer", up.endpoint)) as session:
         bus = Traffic(session, RIG)
         until(lambda: len(bus.drives_after(0)) > 5, 30, "drives flowing")
         for service in ("allocator", "monitor", "controller", "plant"):
@@ -302,7 +303,8 @@ def test_a_second_ctrl_c_forces() -> None:
 # -- the viewer identity against the real services -------------------------------------------
 
 
-def test_a_viewer_cannot_move_the_actuators_of_up(up_run: Callable[..., Up], creds: Path
+def test_a_viewer_cannot_move_the_actuators_of_up(up_run: Callable[..., Up],
+                                                  own_deployment: Path
                                                   ) -> None:
     """Under ``up`` (control off: every real drive is zero), the viewer identity puts valid
     drives of 500 N at the mesh order, a 900 N command and an ALARM alert, each as a
@@ -313,8 +315,8 @@ def test_a_viewer_cannot_move_the_actuators_of_up(up_run: Callable[..., Up], cre
     up = up_run("--speed", "1", "--control", "off")
     up.wait_up({"router", *SERVICES})
     spr, order = Config().gear.samples_per_rev, Config().gear.teeth
-    with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session, \
-            zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as forger:
+    with zenoh.open(client_config_for(own_deployment, "viewer", up.endpoint)) as session, \
+            zenoh.open(client_config_for(own_deployment, "viewer", up.endpoint)) as forger:
         bus = Traffic(session, RIG)
         alerts: list[str] = []
         session.declare_subscriber(keys.topic(RIG, keys.MONITOR_ALERTS),

@@ -12,6 +12,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from meshguard.services import procs
 from meshguard.services.up import RestartPolicy
@@ -35,6 +36,7 @@ def pids_from(lines: list[str]) -> dict[str, int]:
     return found
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     router = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.run(meshguard("up", "--router", router, "--config", config(tmp_path),
@@ -53,6 +55,7 @@ def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     assert "tooth_fault rev 20" in proc.stderr
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_status_lists_live_services_and_sigterm_stops_everything(tmp_path: Path) -> None:
     router = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(meshguard("up", "--router", router, "--config", config(tmp_path),
@@ -105,6 +108,7 @@ def test_restart_policy_backs_off_exponentially_and_never_gives_up() -> None:
     assert policy.next(3, uptime_s=59.9) == (2.0, 4)
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None:
     """``up --rigs 2``: one router, a plant/allocator/controller/monitor set per rig, and one
     dashboard and one exporter for the run (their URLs printed), listed by ``status``;
@@ -154,6 +158,7 @@ def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None
                 p.stdout.close()
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_source_replays_a_recording_through_every_service_and_exits_0(
         tmp_path: Path) -> None:
     """``up --source``: the DAQ bridge in place of the plant; the end of the replay ends the
@@ -183,6 +188,7 @@ def test_up_source_replays_a_recording_through_every_service_and_exits_0(
     assert "missing.csv" in refused.stderr and "not restarting it" in refused.stderr
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_a_second_run_on_the_stored_baseline_raises_no_false_alarm(tmp_path: Path) -> None:
     """The second ``up`` on the same data directory judges from revolution 1 with the first
     run's stored baseline (said in its log): the plant's start-up ringing at revolution 0

@@ -571,7 +571,7 @@ class ZenohBus(_Wiring):
                  stop: threading.Event | None = None) -> None:
         super().__init__(rig, service)
         self.session = open_session(endpoint, service, credentials,
-                                    stop=stop or threading.Event())
+                                    stop=stop or threading.Event(), rig=rig)
         self._lock = threading.Lock()
         self._declared: list[Any] = []
 
@@ -658,12 +658,13 @@ def serving_health(session: zenoh.Session, source: HealthSource) -> Iterator[Hea
         responder.close()
 
 
-def open_session(endpoint: str, service: str, credentials: Path, *, stop: threading.Event
-                 ) -> zenoh.Session:
-    """The one place a MeshGuard service opens its zenoh session: as ``service``'s identity,
-    waiting for the router for ever ("waiting for router at …" once) but not past ``stop``."""
+def open_session(endpoint: str, service: str, credentials: Path, *, stop: threading.Event,
+                 rig: str | None = None) -> zenoh.Session:
+    """The one place a MeshGuard service opens its zenoh session: as ``service``'s identity
+    (bound to ``rig`` where the credential set has per-rig identities), waiting for the router
+    for ever ("waiting for router at …" once) but not past ``stop``."""
     return open_client(lambda ms: client_config_for(credentials, service, endpoint,
-                                                    connect_timeout_ms=ms),
+                                                    connect_timeout_ms=ms, rig=rig),
                        endpoint, timeout_s=None, stop=stop, log=log)
 
 

@@ -48,12 +48,14 @@ import zenoh
 
 from meshguard.common.config import ConfigError
 from meshguard.common.transport.connect import open_client
+from meshguard.common.transport.rig_policy import RIG_BOUND_ROLES, bind_to_rigs, username
 from meshguard.common.transport.zenoh_config import (
     Tls,
     client_config,
     listen_endpoints,
     router_config,
 )
+from meshguard.common.wire import keys
 
 IDENTITIES = ("sensor", "allocator", "controller", "monitor", "viewer", "mesh")
 CLIENT_IDENTITIES = IDENTITIES[:-1]
@@ -125,10 +127,23 @@ def _existing(path: Path, what: str) -> Path:
     return path
 
 
-def load_identity(directory: Path, identity: str) -> Identity:
-    """Read ``directory/<identity>.json``; CredentialsError naming the file if it is missing,
-    malformed or readable by others."""
-    path = _secret_file(Path(directory) / f"{identity}.json")
+def identity_file(directory: Path, identity: str, rig: str | None = None) -> Path:
+    """Where ``identity``'s secrets are: ``directory/<rig>/<identity>.json`` when the set binds
+    that identity to ``rig`` (``init(..., rigs=...)``), else ``directory/<identity>.json``."""
+    bound = Path(directory) / rig / f"{identity}.json" if rig else None
+    return bound if bound is not None and bound.exists() else Path(directory) / f"{identity}.json"
+
+
+def rigs_of(directory: Path) -> list[str]:
+    """The rigs a credential set has bound identities for (its ``<rig>/`` folders)."""
+    return sorted(d.name for d in Path(directory).iterdir()
+                  if d.is_dir() and any((d / f"{r}.json").exists() for r in RIG_BOUND_ROLES))
+
+
+def load_identity(directory: Path, identity: str, rig: str | None = None) -> Identity:
+    """Read ``identity``'s file (:func:`identity_file`); CredentialsError naming the file if it
+    is missing, malformed or readable by others."""
+    path = _secret_file(identity_file(directory, identity, rig))
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -145,7 +160,7 @@ def load_identity(directory: Path, identity: str) -> Identity:
         value = data.get(field)
         if value is not None and not isinstance(value, str):
             raise CredentialsError(f"{path}: {field!r} must be a file name")
-        files[field] = None if value is None else Path(directory) / value
+        files[field] = None if value is None else path.parent / value
     assert isinstance(user, str) and isinstance(password, str)
     return Identity(identity, user, password, files["certificate"], files["private_key"])
 
@@ -166,15 +181,16 @@ def _own_tls(directory: Path, ident: Identity, why: str) -> Tls:
 
 
 def client_config_for(directory: Path, service: str, endpoint: str, *,
-                      connect_timeout_ms: int = -1) -> zenoh.Config:
+                      connect_timeout_ms: int = -1, rig: str | None = None) -> zenoh.Config:
     """The client configuration of ``service`` (or an identity name) for the router at
-    ``endpoint``, with its identity from ``directory``: user/password always, and for a
-    ``tls/`` endpoint the CA and the identity's certificate (mutual TLS).
+    ``endpoint``, with its identity from ``directory`` (bound to ``rig`` where the set has
+    per-rig identities): user/password always, and for a ``tls/`` endpoint the CA and the
+    identity's certificate (mutual TLS).
 
     The one call each service or tool makes: ``zenoh.open(client_config_for(args.credentials,
     "echo", endpoint))``. Raises CredentialsError naming the file it wanted.
     """
-    ident = load_identity(directory, identity_of(service))
+    ident = load_identity(directory, identity_of(service), rig)
     tls = _own_tls(directory, ident, f"the TLS endpoint {endpoint}") if _is_tls([endpoint]) \
         else None
     return client_config(endpoint, user=ident.user, password=ident.password, tls=tls,
@@ -182,12 +198,14 @@ def client_config_for(directory: Path, service: str, endpoint: str, *,
 
 
 def open_session_as(service: str, endpoint: str, directory: Path, *, stop: threading.Event,
-                    log: logging.Logger, timeout_s: float | None = None) -> zenoh.Session:
-    """A client session of ``service``'s identity (from ``directory``) to the router at
-    ``endpoint``: waits up to ``timeout_s`` (None: as long as it takes) and honours ``stop``
-    (common/transport/connect.py ``open_client``)."""
+                    log: logging.Logger, timeout_s: float | None = None,
+                    rig: str | None = None) -> zenoh.Session:
+    """A client session of ``service``'s identity (from ``directory``, bound to ``rig`` where
+    the set has per-rig identities) to the router at ``endpoint``: waits up to ``timeout_s``
+    (None: as long as it takes) and honours ``stop`` (common/transport/connect.py
+    ``open_client``)."""
     return open_client(lambda ms: client_config_for(directory, service, endpoint,
-                                                    connect_timeout_ms=ms),
+                                                    connect_timeout_ms=ms, rig=rig),
                        endpoint, timeout_s=timeout_s, stop=stop, log=log)
 
 
@@ -212,9 +230,14 @@ def router_config_for(directory: Path, *, config_file: Path, listen: Sequence[st
                   certificate=_existing(directory / ROUTER_CERT_FILE, f"for {why}"),
                   private_key=_secret_file(directory / ROUTER_KEY_FILE), mutual=True)
     mesh = load_identity(directory, "mesh") if connect else None
-    return router_config(listen, config_file=config_file, users_file=users, tls=tls,
+    conf = router_config(listen, config_file=config_file, users_file=users, tls=tls,
                          connect=connect, user=mesh.user if mesh else None,
                          password=mesh.password if mesh else None)
+    rigs = rigs_of(directory)
+    if rigs:  # a set with per-rig identities: each may touch only its rig's keys
+        acl = json.loads(conf.get_json("access_control"))
+        conf.insert_json5("access_control", json.dumps(bind_to_rigs(acl, rigs)))
+    return conf
 
 
 def _write_secret(path: Path, text: str) -> None:
@@ -273,13 +296,29 @@ def _make_certificates(directory: Path, hosts: Sequence[str], openssl: str) -> l
 
 def init(directory: Path, *, tls: bool = False, hosts: Sequence[str] = ("localhost",
                                                                           "127.0.0.1"),
-         force: bool = False, openssl: str = "openssl") -> list[Path]:
+         force: bool = False, openssl: str = "openssl", rigs: Sequence[str] = ()
+         ) -> list[Path]:
     """Make a fresh credential set in ``directory`` (created 0700; files 0600): a random
     password per identity, the router's dictionary and, with ``tls``, a throw-away CA and
-    certificates (the router's valid for ``hosts``). Refuses to overwrite an existing set
-    unless ``force``. Returns the files written."""
+    certificates (the router's valid for ``hosts``). With ``rigs``, the service identities
+    (:data:`RIG_BOUND_ROLES`) are made per rig, ``directory/<rig>/<identity>.json`` with the
+    username ``<identity>@<rig>``, and none for every rig: the router lets each touch only its
+    rig's keys (:mod:`~meshguard.common.transport.rig_policy`); the viewer and the mesh stay
+    fleet-wide. Refuses to overwrite an existing set unless ``force`` (which removes the old
+    set's identity files first). Returns the files written."""
     directory = Path(directory)
-    existing = [directory / f"{i}.json" for i in IDENTITIES if (directory / f"{i}.json").exists()]
+    for rig in rigs:
+        if rig == "*" or not rig:
+            raise CredentialsError(f"rig {rig!r}: name each rig ([a-z0-9-]{{1,32}})")
+        try:
+            keys.check_rig(rig)
+        except ValueError as exc:
+            raise CredentialsError(str(exc)) from None
+    stale = [directory / f"{i}.json" for i in IDENTITIES]
+    if directory.is_dir():
+        stale += [d / f"{i}.json" for d in directory.iterdir() if d.is_dir()
+                  for i in RIG_BOUND_ROLES]
+    existing = [p for p in stale if p.exists()]
     if existing and not force:
         raise CredentialsError(f"{existing[0]} exists: a set is already there "
                                f"(`meshguard credentials init --force` replaces it)")
@@ -288,24 +327,35 @@ def init(directory: Path, *, tls: bool = False, hosts: Sequence[str] = ("localho
         directory.chmod(0o700)
     except OSError as exc:
         raise CredentialsError(f"cannot make {directory}: {exc.strerror}") from None
+    for path in existing:
+        path.unlink()
     made = _make_certificates(directory, hosts, openssl) if tls else []
     users = []
-    for identity in IDENTITIES:
+    wanted: list[tuple[str, str | None]] = [
+        (identity, None) for identity in IDENTITIES if not (rigs and identity in RIG_BOUND_ROLES)]
+    wanted += [(identity, rig) for rig in rigs for identity in RIG_BOUND_ROLES]
+    for identity, bound in wanted:
         password = secrets.token_urlsafe(24)  # [A-Za-z0-9_-]: no ':' for the dictionary
-        entry: dict[str, str] = {"user": identity, "password": password}
+        user = identity if bound is None else username(identity, bound)
+        entry: dict[str, str] = {"user": user, "password": password}
         if tls:
             own = "router" if identity == "mesh" else identity
-            entry.update(certificate=f"{own}-cert.pem", private_key=f"{own}-key.pem")
-        _write_secret(directory / f"{identity}.json", json.dumps(entry, indent=1) + "\n")
-        made.append(directory / f"{identity}.json")
-        users.append(f"{identity}:{password}\n")
+            up = "" if bound is None else "../"  # the role's certificate, for every rig
+            entry.update(certificate=f"{up}{own}-cert.pem", private_key=f"{up}{own}-key.pem")
+        home = directory if bound is None else directory / bound
+        if bound is not None:
+            home.mkdir(mode=0o700, exist_ok=True)
+        _write_secret(home / f"{identity}.json", json.dumps(entry, indent=1) + "\n")
+        made.append(home / f"{identity}.json")
+        users.append(f"{user}:{password}\n")
     _write_secret(directory / USERS_FILE, "".join(users))
     made.append(directory / USERS_FILE)
     return made
 
 
-def init_for_run(directory: Path) -> list[Path]:
-    """A fresh set for one ``meshguard up`` run in ``directory``, replacing the previous run's.
+def init_for_run(directory: Path, rigs: Sequence[str] = ()) -> list[Path]:
+    """A fresh set for one ``meshguard up`` run in ``directory`` (its service identities bound
+    to ``rigs``), replacing the previous run's.
     A set that ``up`` did not make (no ``made-by-meshguard-up`` marker: a deployment's, from
     ``meshguard credentials init``) is never replaced: CredentialsError."""
     directory = Path(directory)
@@ -313,6 +363,6 @@ def init_for_run(directory: Path) -> list[Path]:
     if (directory / "viewer.json").exists() and not marker.exists():
         raise CredentialsError(f"{directory} holds a credential set that `meshguard up` did not "
                                f"make; give up another directory")
-    made = init(directory, force=True)
+    made = init(directory, force=True, rigs=rigs)
     _write_secret(marker, "this set is replaced by the next `meshguard up`\n")
     return [*made, marker]
