@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import sys
 import threading
 from pathlib import Path
@@ -11,12 +10,10 @@ from typing import TextIO
 
 from meshguard.common.transport.bus import Inbox
 from meshguard.common.transport.connect import WAIT_S
-from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.transport.viewer import ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import SEVERITY_RANK, Alert, MessageError, decode
 from meshguard.services.echo import to_json
-
-log = logging.getLogger("meshguard.alerts")
 
 
 def line(alert: Alert, as_json: bool) -> str:
@@ -32,9 +29,8 @@ def follow(endpoint: str, rig: str, *, severity: str, as_json: bool, stop: threa
     """Print live alerts of ``rig`` (or ``*``) at or above ``severity`` until stopped (the
     viewer identity of ``credentials``; waits ``WAIT_S`` for the router)."""
     inbox = Inbox("alerts")
-    with open_session_as("alerts", endpoint, credentials, timeout_s=WAIT_S, stop=stop,
-                         log=log) as session:
-        session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
+    with ZenohViewerBus(endpoint, "alerts", credentials, timeout_s=WAIT_S, stop=stop) as bus:
+        bus.subscribe(keys.topic(rig, keys.MONITOR_ALERTS), inbox)
         while not stop.is_set():
             item = inbox.get(timeout=0.1)
             if item is None:
@@ -58,23 +54,19 @@ def history(endpoint: str, rig: str, *, from_rev: int | None, to_rev: int | None
     selector = f"{keys.topic(rig, keys.MONITOR_ALERT_HISTORY)}/**?{params}"
     refused = False
     alerts = []
-    with open_session_as("alerts", endpoint, credentials, timeout_s=timeout,
-                         stop=threading.Event(), log=log) as session:
-        for reply in session.get(selector, timeout=timeout):
-            if reply.ok is None:
-                err = reply.err
-                text = err.payload.to_bytes().decode(errors="replace") if err else "no reply"
+    with ZenohViewerBus(endpoint, "alerts", credentials, timeout_s=timeout) as bus:
+        for reply in bus.get(selector, timeout=timeout):
+            if not reply.ok:
+                text = reply.payload.decode(errors="replace") or "no reply"
                 print(f"meshguard alerts: {text}", file=sys.stderr)
                 refused = True
                 continue
             try:
-                alerts.append(decode(reply.ok.payload.to_bytes(), Alert,
-                                     key=str(reply.ok.key_expr)))
+                alerts.append(decode(reply.payload, Alert, key=reply.key))
             except MessageError as exc:
                 print(f"meshguard alerts: bad reply: {exc}", file=sys.stderr)
-        monitor_alive = bool(alerts) or any(
-            r.ok is not None
-            for r in session.liveliness().get(keys.alive(rig, "monitor"), timeout=timeout))
+        monitor_alive = bool(alerts) or bool(bus.alive(rig, service="monitor",
+                                                       timeout_s=timeout))
     if refused:
         return 1
     if not monitor_alive:

@@ -26,14 +26,12 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-import zenoh
-
 from meshguard.common import config as config_mod
 from meshguard.common.config import ConfigError
 from meshguard.common.monitoring import delivery
 from meshguard.common.monitoring.delivery import Mark
-from meshguard.common.transport.bus import HealthSource, Inbox, serving_health
-from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.transport.bus import HealthSource, Inbox
+from meshguard.common.transport.viewer import Alive, ViewerBus, ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, MessageError, decode
 from meshguard.services import credentials_cmd
@@ -105,50 +103,45 @@ class Notifier:
         """Deliver alerts of ``rig`` (or ``*``) until ``stop``; the liveliness token goes
         under ``rig``, or ``home_rig`` (the config's) when watching every rig."""
         inbox = Inbox("notify")
-        monitors: queue.Queue[str] = queue.Queue()
+        monitors: queue.Queue[str] = queue.Queue()  # rigs whose monitor came up
 
-        def on_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                monitors.put(str(sample.key_expr))
+        def on_token(token: Alive, present: bool) -> None:
+            if present:
+                monitors.put(token.rig)
 
-        with open_session_as("notify", endpoint, credentials, stop=stop, log=log) as session:
-            session.declare_subscriber(keys.topic(rig, keys.MONITOR_ALERTS), inbox.callback)
-            session.liveliness().declare_subscriber(keys.alive(rig, "monitor"), on_token)
+        with ZenohViewerBus(endpoint, "notify", credentials, stop=stop) as bus:
+            bus.subscribe(keys.topic(rig, keys.MONITOR_ALERTS), inbox)
+            bus.watch_alive(keys.alive(rig, "monitor"), on_token, history=False)
             own_rig = home_rig if rig == "*" else rig
-            source = HealthSource(own_rig, "notify", inboxes=[inbox],
-                                  hooks=[lambda: {"delivered": self.delivered,
-                                                  "refused": self.failed}])
-            with serving_health(session, source):
-                token = session.liveliness().declare_token(
-                    keys.alive(own_rig, "notify", os.getpid()))
-                log.info("notify: %s alerts of rig %s to %s (state %s)", self.severity, rig,
-                         self.url, self.state)
-                self.catch_up(session, rig, stop)
-                while not stop.is_set():
-                    try:
-                        key = monitors.get_nowait()
-                    except queue.Empty:
-                        pass
-                    else:
-                        self.catch_up(session, keys.parse_alive(key)[0], stop)
-                    item = inbox.get(timeout=0.1)
-                    alert = None if item is None else inbox.decode(item, Alert)
-                    if alert is not None:
-                        self.deal(alert, stop)
-                token.undeclare()
+            bus.declare_alive(HealthSource(own_rig, "notify", inboxes=[inbox],
+                                           hooks=[lambda: {"delivered": self.delivered,
+                                                           "refused": self.failed}]))
+            log.info("notify: %s alerts of rig %s to %s (state %s)", self.severity, rig,
+                     self.url, self.state)
+            self.catch_up(bus, rig, stop)
+            while not stop.is_set():
+                try:
+                    monitor_rig = monitors.get_nowait()
+                except queue.Empty:
+                    pass
+                else:
+                    self.catch_up(bus, monitor_rig, stop)
+                item = inbox.get(timeout=0.1)
+                alert = None if item is None else inbox.decode(item, Alert)
+                if alert is not None:
+                    self.deal(alert, stop)
         log.info("notify stopped: %d delivered, %d refused by the webhook", self.delivered,
                  self.failed)
         return 0
 
-    def catch_up(self, session: zenoh.Session, rig: str, stop: threading.Event) -> None:
+    def catch_up(self, bus: ViewerBus, rig: str, stop: threading.Event) -> None:
         """Deliver the stored alerts of ``rig`` (or ``*``) past the marks."""
         stored = []
-        for reply in session.get(history_selector(rig), timeout=HISTORY_TIMEOUT_S,
-                                 consolidation=zenoh.ConsolidationMode.NONE):
-            if reply.ok is None:
+        for reply in bus.get(history_selector(rig), timeout=HISTORY_TIMEOUT_S):
+            if not reply.ok:
                 continue
             try:
-                stored.append(decode(reply.ok.payload.to_bytes(), Alert))
+                stored.append(decode(reply.payload, Alert))
             except MessageError as exc:
                 log.warning("bad history reply: %s", exc)
         for alert in delivery.in_order(stored):

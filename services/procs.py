@@ -1,5 +1,6 @@
 """``meshguard`` child processes: start, watch, stop — shared by ``meshguard up``, the
-benches and the tests.
+benches and the tests (the watch on their liveliness tokens is the transport's,
+``meshguard.common.transport.viewer``, named here too).
 
 A child started by :func:`start` runs ``python -m meshguard.services.cli ARGS`` in its own process
 group
@@ -20,13 +21,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import zenoh
-
-from meshguard.common.wire import keys
+from meshguard.common.transport import viewer
 
 ROOT = Path(__file__).resolve().parent.parent
 STOP_TIMEOUT_S = 10.0
@@ -151,42 +149,7 @@ def wait_for_port(host: str, port: int, *, timeout_s: float,
     return False
 
 
-# -- liveliness ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, order=True)
-class Alive:
-    """One liveliness token: a running service."""
-
-    rig: str
-    service: str
-    pid: int
-
-
-def alive(session: zenoh.Session, rig: str = "*", *, timeout_s: float = 1.0) -> set[Alive]:
-    """The services of ``rig`` (or ``*``) whose liveliness tokens the router knows now."""
-    found = set()
-    for reply in session.liveliness().get(keys.alive(rig, "*"), timeout=timeout_s):
-        if reply.ok is not None:
-            with contextlib.suppress(ValueError):
-                found.add(Alive(*keys.parse_alive(str(reply.ok.key_expr))))
-    return found
-
-
-def wait_alive(session: zenoh.Session, wanted: Iterable[tuple[str, str]], *, timeout_s: float,
-               stop: threading.Event | None = None,
-               check: Callable[[], None] = lambda: None) -> set[tuple[str, str]]:
-    """Wait until every ``(rig, service)`` of ``wanted`` holds a token; returns those still
-    missing at ``timeout_s`` or when ``stop`` is set (empty: all alive). ``check()`` runs
-    between polls (e.g. raising when a child died)."""
-    stop = stop or threading.Event()
-    missing = set(wanted)
-    rigs = {rig for rig, _ in missing}
-    selector = rigs.pop() if len(rigs) == 1 else "*"
-    deadline = time.monotonic() + timeout_s
-    while missing and not stop.is_set() and time.monotonic() < deadline:
-        missing -= {(a.rig, a.service) for a in alive(session, selector, timeout_s=0.5)}
-        check()
-        if missing:
-            stop.wait(0.05)
-    return missing
+# -- liveliness: the transport's watch, named here for the tests and benches that start children
+Alive = viewer.Alive
+alive = viewer.alive
+wait_alive = viewer.wait_alive

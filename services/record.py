@@ -1,11 +1,12 @@
 """``meshguard record``: every message of a rig into one MCAP run file (common/wire/run_file.py).
 
-Read-only: it subscribes and publishes nothing. The zenoh callback only stamps the receive
-time and enqueues (bounded; an overflow is counted and written down as a gap); a writer
-thread decodes the header for the gap check and writes. When a sensor stream starts (a new
-epoch on ``sensor/accel``) the recorder asks ``sensor/info`` and records the answer on its
-key, so a replay knows what each row is. SIGINT/SIGTERM stop it cleanly: the queue is
-drained, the counters go into the metadata and MCAP's summary is written.
+Read-only (a viewer bus, common/transport/viewer.py): it subscribes and publishes nothing.
+The bus's callback only stamps the receive time and enqueues (bounded; an overflow is
+counted and written down as a gap); a writer thread decodes the header for the gap check and
+writes. When a sensor stream starts (a new epoch on ``sensor/accel``) the recorder asks
+``sensor/info`` and records the answer on its key, so a replay knows what each row is.
+SIGINT/SIGTERM stop it cleanly: the queue is drained, the counters go into the metadata and
+MCAP's summary is written.
 """
 
 from __future__ import annotations
@@ -20,9 +21,8 @@ from collections import Counter
 from pathlib import Path
 from typing import IO
 
-import zenoh
-
-from meshguard.common.transport.bus import Bus, Inbox, ZenohBus
+from meshguard.common.transport.bus import HealthSource, Inbox, Received
+from meshguard.common.transport.viewer import ViewerBus, ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import MessageError, SampleBlock, decode_any
 from meshguard.common.wire.run_file import (
@@ -66,10 +66,9 @@ class _Stamped(Inbox):
         super().__init__("record", maxsize=1)
         self.items: queue.Queue[tuple[int, str, bytes]] = queue.Queue(maxsize=QUEUE_MESSAGES)
 
-    def callback(self, sample: zenoh.Sample) -> None:
+    def push(self, item: Received) -> None:
         try:
-            self.items.put_nowait((time.time_ns(), str(sample.key_expr),
-                                   sample.payload.to_bytes()))
+            self.items.put_nowait((time.time_ns(), item.key, item.payload))
         except queue.Full:
             self.overflow += 1
 
@@ -146,11 +145,11 @@ def _drain(inbox: _Stamped, writer: RunWriter, stop: threading.Event) -> None:
                                        inbox.overflow - reported))
 
 
-def _describe_streams(bus: Bus, writer: RunWriter, inbox: _Stamped) -> None:
+def _describe_streams(bus: ViewerBus, rig: str, writer: RunWriter, inbox: _Stamped) -> None:
     """For each sensor stream that started, record the sensor node's ``sensor/info``."""
     while not writer.new_streams.empty():
         epoch = writer.new_streams.get_nowait()
-        replies = [r for r in bus.get(keys.SENSOR_INFO, timeout=2.0) if r.ok]
+        replies = [r for r in bus.get(keys.topic(rig, keys.SENSOR_INFO), timeout=2.0) if r.ok]
         if not replies:
             log.warning("sensor stream %x: no sensor/info answer; a replay will not know "
                         "what its rows are", epoch)
@@ -166,18 +165,18 @@ def record(endpoint: str, rig: str, out: Path, topics: list[str], stop: threadin
     except OSError as exc:
         log.error("cannot write %s: %s", out, exc.strerror)
         return 1
-    with stream, ZenohBus(endpoint, rig, "record", credentials, stop=stop) as bus:
+    with stream, ZenohViewerBus(endpoint, "record", credentials, stop=stop) as bus:
         writer = RunWriter(stream)
         inbox = _Stamped()
         done = threading.Event()
         thread = threading.Thread(target=_drain, args=(inbox, writer, done), name="writer")
         thread.start()
         for topic in topics:
-            bus.subscribe(topic, inbox)
-        bus.declare_alive()
+            bus.subscribe(keys.topic(rig, topic), inbox)
+        bus.declare_alive(HealthSource(rig, "record", inboxes=[inbox]))
         log.info("recording %s of rig %s into %s", ",".join(topics), rig, out)
         while not stop.wait(POLL_S):
-            _describe_streams(bus, writer, inbox)
+            _describe_streams(bus, rig, writer, inbox)
         done.set()
         thread.join()
         writer.finish({"queue_overflow": inbox.overflow})

@@ -1,11 +1,12 @@
 """Read-only bus feed into :class:`meshguard.services.rig_view.RigView`\\ s: subscribe, query,
 liveliness.
 
-A :class:`RigFeed` publishes nothing (a read-only identity suffices): it subscribes to the
-chosen topics of every rig matched by its selector, to the rigs' liveliness tokens, and queries
-each rig's alert history (when the rig is first seen and whenever a monitor comes up) and its
-``sensor/info`` (whenever a sensor node comes up). Zenoh callbacks only copy into bounded
-inboxes; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
+A :class:`RigFeed` publishes nothing (it reads through a
+:class:`~meshguard.common.transport.viewer.ViewerBus`): it subscribes to the chosen topics of
+every rig matched by its selector, to the rigs' liveliness tokens, and queries each rig's alert
+history (when the rig is first seen and whenever a monitor comes up) and its ``sensor/info``
+(whenever a sensor node comes up). The bus's callbacks only copy into bounded inboxes and
+queues; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
 
 It never falls behind the bus: alerts are always taken whole, everything else within a time
 budget per pump, and what is left over is discarded and counted in :attr:`RigFeed.dropped`
@@ -14,15 +15,13 @@ budget per pump, and what is left over is discarded and counted in :attr:`RigFee
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import queue
 import time
 from collections.abc import Callable, Iterable
 
-import zenoh
-
-from meshguard.common.transport.bus import HealthSource, Inbox, Received
+from meshguard.common.transport.bus import HealthSource, Inbox, Received, Reply
+from meshguard.common.transport.viewer import Alive, ViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
@@ -56,48 +55,43 @@ def history_selector(rig: str) -> str:
 
 
 class RigFeed:
-    """Feeds a :class:`RigView` per rig from ``session`` (see the module docstring)."""
+    """Feeds a :class:`RigView` per rig from ``bus`` (see the module docstring)."""
 
     stream_limit = 1 << 16  # stream items looked at per pump (the rest wait for the next)
 
-    def __init__(self, session: zenoh.Session, service: str, *, rig: str = "*",
+    def __init__(self, bus: ViewerBus, service: str, *, rig: str = "*",
                  topics: Iterable[str] = tuple(TOPIC_TYPES),
                  new_view: Callable[[str], RigView], maxsize: int = 4096) -> None:
-        self.session = session
+        self.bus = bus
         self.rig = keys.check_rig(rig)
         self.new_view = new_view
         self.views: dict[str, RigView] = {}
         self.alerts = Inbox(f"{service}-alerts", maxsize)
         self.replies = Inbox(f"{service}-replies", maxsize)
         self.stream = Inbox(service, maxsize)
-        self._alive: queue.Queue[tuple[str, bool]] = queue.Queue(maxsize)
+        self._alive: queue.Queue[tuple[Alive, bool]] = queue.Queue(maxsize)
         self.dropped = 0  # messages discarded by the time budget
         self.on_alert: Callable[[Alert, bool], None] | None = None  # (alert, live) per new id
-        self._entities: list[object] = []
         for topic in topics:
-            inbox = self.alerts if topic == keys.MONITOR_ALERTS else self.stream
-            self._entities.append(
-                session.declare_subscriber(keys.topic(self.rig, topic), inbox.callback))
-        self._entities.append(session.liveliness().declare_subscriber(
-            keys.alive(self.rig, "*"), self._on_token, history=True))
+            bus.subscribe(keys.topic(self.rig, topic),
+                          self.alerts if topic == keys.MONITOR_ALERTS else self.stream)
+        bus.watch_alive(keys.alive(self.rig, "*"), self._on_token, history=True)
         self._query(history_selector(self.rig))
 
-    # -- zenoh callbacks (copy only) --------------------------------------------------------
-    def _on_token(self, sample: zenoh.Sample) -> None:
+    # -- the bus's callbacks (copy only) ----------------------------------------------------
+    def _on_token(self, token: Alive, present: bool) -> None:
         try:
-            self._alive.put_nowait((str(sample.key_expr),
-                                    sample.kind == zenoh.SampleKind.PUT))
+            self._alive.put_nowait((token, present))
         except queue.Full:
             self.stream.overflow += 1
 
-    def _on_reply(self, reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
-            self.replies.callback(reply.ok)
+    def _on_replies(self, replies: list[Reply]) -> None:
+        for reply in replies:
+            if reply.ok:
+                self.replies.push(Received(reply.key, reply.payload))
 
     def _query(self, selector: str) -> None:
-        # no consolidation: every stored alert is its own reply, possibly all on one key
-        self.session.get(selector, self._on_reply, timeout=QUERY_TIMEOUT_S,
-                         consolidation=zenoh.ConsolidationMode.NONE)
+        self.bus.query(selector, self._on_replies, timeout=QUERY_TIMEOUT_S)
 
     # -- the consumer's thread --------------------------------------------------------------
     @property
@@ -137,10 +131,10 @@ class RigFeed:
         deadline = time.monotonic() + budget_s
         while True:
             try:
-                key, present = self._alive.get_nowait()
+                token, present = self._alive.get_nowait()
             except queue.Empty:
                 break
-            self._token(key, present)
+            self._token(token, present)
         for item in self.replies.drain():
             msg = self._decode_reply(item)
             if msg is not None:
@@ -185,22 +179,9 @@ class RigFeed:
             return
         view.apply(msg)
 
-    def _token(self, key: str, present: bool) -> None:
-        try:
-            rig, service, pid = keys.parse_alive(key)
-        except ValueError:
-            return
-        view = self.view(rig)
-        view.alive(service, pid, present)
-        if present and service == "monitor":
-            self._query(history_selector(rig))
-        if present and service in SENSOR_NODES:
-            self._query(keys.topic(rig, keys.SENSOR_INFO))
-
-    def close(self) -> None:
-        for entity in reversed(self._entities):
-            undeclare = getattr(entity, "undeclare", None)
-            if undeclare is not None:
-                with contextlib.suppress(zenoh.ZError):  # gone with a lost router
-                    undeclare()
-        self._entities.clear()
+    def _token(self, token: Alive, present: bool) -> None:
+        self.view(token.rig).alive(token.service, token.pid, present)
+        if present and token.service == "monitor":
+            self._query(history_selector(token.rig))
+        if present and token.service in SENSOR_NODES:
+            self._query(keys.topic(token.rig, keys.SENSOR_INFO))

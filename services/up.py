@@ -48,12 +48,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from meshguard.common.config import ConfigError
 from meshguard.common.transport import credentials as credentials_mod
-from meshguard.common.transport.connect import EndpointError, open_client, parse_endpoint
-from meshguard.common.transport.credentials import client_config_for, open_session_as
+from meshguard.common.transport.bus import Received
+from meshguard.common.transport.connect import EndpointError, parse_endpoint
+from meshguard.common.transport.viewer import Alive, ViewerBus, ZenohViewerBus
 from meshguard.common.wire import keys, messages
 from meshguard.services import procs
 from meshguard.services.runtime import graceful_stop
@@ -256,31 +255,26 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
         return 1
     print(f"router up: {endpoint} (pid {proc.pid})", flush=True)
     announce: queue.Queue[str] = queue.Queue()
-    seen: set[str] = set()
-    activity = [time.monotonic()]  # when the last control/monitor message came
+    seen: set[Alive] = set()
+    activity = _Activity()
 
-    def on_token(sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.PUT and key not in seen:
-            seen.add(key)
-            rig, service, pid = keys.parse_alive(key)
-            where = f"{urls[service]}" if service in urls else f"rig {rig}"
-            announce.put(f"{service} up: {where} (pid {pid})")
+    def on_token(token: Alive, present: bool) -> None:
+        if present and token not in seen:
+            seen.add(token)
+            where = urls.get(token.service, f"rig {token.rig}")
+            announce.put(f"{token.service} up: {where} (pid {token.pid})")
 
-    def on_output(_: zenoh.Sample) -> None:
-        activity[0] = time.monotonic()
-
-    with open_session_as("up", endpoint, credentials, timeout_s=ROUTER_START_S, stop=stop,
-                         log=log) as session:
-        session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
+    with ZenohViewerBus(endpoint, "up", credentials, timeout_s=ROUTER_START_S,
+                        stop=stop) as bus:
+        bus.watch_alive(keys.alive("*", "*"), on_token, history=True)
         for topic in ("control/**", "monitor/**"):
-            session.declare_subscriber(keys.topic("*", topic), on_output)
+            bus.subscribe(keys.topic("*", topic), activity)
         # the sensor nodes last, once the others listen, so no one misses revolution 0
         nodes = sup.sensor_nodes
         others = [c for c in sup.services if c not in nodes]
         for child in others:
             child.start()
-        missing = procs.wait_alive(session, {c.token for c in others},
+        missing = procs.wait_alive(bus, {c.token for c in others},
                                    timeout_s=SERVICES_START_S, stop=stop)
         if missing:
             log.warning("not up after %g s: %s; starting the sensor nodes anyway",
@@ -300,20 +294,31 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
     return 0
 
 
-def _drain(activity: list[float], stop: threading.Event) -> None:
+class _Activity:
+    """When the last control/monitor message came (monotonic s): a subscription's receiver
+    that keeps nothing else."""
+
+    def __init__(self) -> None:
+        self.last = time.monotonic()
+
+    def push(self, item: Received) -> None:
+        self.last = time.monotonic()
+
+
+def _drain(activity: _Activity, stop: threading.Event) -> None:
     """Wait until no control/monitor message came for ``DRAIN_QUIET_S`` (the consumers have
     handled the last revolutions), at most ``DRAIN_MAX_S``, or ``stop``."""
     log.info("every sensor node finished; waiting for the others to drain what it published")
     deadline = time.monotonic() + DRAIN_MAX_S
     while not stop.is_set():
         now = time.monotonic()
-        if now - activity[0] >= DRAIN_QUIET_S:
+        if now - activity.last >= DRAIN_QUIET_S:
             log.info("drained; stopping every service")
             return
         if now >= deadline:
             log.warning("still busy after %g s; stopping every service anyway", DRAIN_MAX_S)
             return
-        stop.wait(min(POLL_S * 4, DRAIN_QUIET_S - (now - activity[0])))
+        stop.wait(min(POLL_S * 4, DRAIN_QUIET_S - (now - activity.last)))
 
 
 def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
@@ -324,30 +329,27 @@ def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
     ``credentials``. Raises :class:`~meshguard.common.transport.connect.RouterUnavailable` when no
     router answers
     within ``timeout_s``."""
-    with open_client(lambda ms: client_config_for(credentials, "status", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=timeout_s, stop=stop or threading.Event(),
-                     log=log) as session:
-        live = sorted(procs.alive(session, rig, timeout_s=timeout_s))
-        found = _health_replies(session, rig, timeout_s) if live else {}
+    with ZenohViewerBus(endpoint, "status", credentials, timeout_s=timeout_s,
+                        stop=stop) as bus:
+        live = sorted(bus.alive(rig, timeout_s=timeout_s))
+        found = _health_replies(bus, rig, timeout_s) if live else {}
     return [{**dataclasses.asdict(a), "health": found.get((a.rig, a.service, a.pid))}
             for a in live]
 
 
-def _health_replies(session: zenoh.Session, rig: str, timeout_s: float
+def _health_replies(bus: ViewerBus, rig: str, timeout_s: float
                     ) -> dict[tuple[str, str, int], dict[str, Any]]:
     """Every health reply of ``rig`` (or ``*``) by (rig, service, pid); a reply that does not
     decode, or whose service is not its key's, is logged and left out."""
     out: dict[tuple[str, str, int], dict[str, Any]] = {}
-    # every process answers on its service's key: two instances of one service share it
-    replies = session.get(keys.health(rig), timeout=timeout_s,
-                          consolidation=zenoh.ConsolidationMode.NONE)
-    for reply in replies:
-        if reply.ok is None:
+    # every process answers on its service's key: two instances of one service share it (the
+    # viewer bus consolidates none away)
+    for reply in bus.get(keys.health(rig), timeout=timeout_s):
+        if not reply.ok:
             continue
-        key = str(reply.ok.key_expr)
+        key = reply.key
         try:
-            h = messages.decode(reply.ok.payload.to_bytes(), messages.Health, key=key)
+            h = messages.decode(reply.payload, messages.Health, key=key)
         except messages.MessageError as exc:
             log.warning("health reply on %s rejected: %s", key, exc)
             continue

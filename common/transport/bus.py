@@ -5,6 +5,9 @@
   and for benches: a put is delivered synchronously into every matching subscriber's inbox,
   queries reach the matching queryables, liveliness tokens are visible to every bus.
 
+The read-only tools' bus, across rigs, is beside it (common/transport/viewer.py); both declare
+their liveliness tokens through :func:`declare_presence` (or the memory network's).
+
 Both take the same inboxes. Zenoh callbacks (or the memory network) only copy the payload into
 an :class:`Inbox` (never decode, never call zenoh) and wake the bus's :class:`Wakeup`; the
 service's own thread blocks in :meth:`Bus.wait` until anything arrived in any of its inboxes
@@ -18,10 +21,11 @@ import contextlib
 import logging
 import os
 import queue
+import secrets
 import threading
 import time
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
@@ -47,6 +51,7 @@ from meshguard.common.wire.messages import (
 
 log = logging.getLogger("meshguard.bus")
 M = TypeVar("M", bound=Message)
+T = TypeVar("T")
 LOG_INTERVAL_S = 10.0
 STOP_CHECK_S = 0.1  # longest a Bus.wait goes without looking at its stop event
 
@@ -62,11 +67,36 @@ class Received:
 
 @dataclass(frozen=True)
 class Reply:
-    """One reply to :meth:`Bus.get`: ``ok`` False for an error reply (``payload`` its text)."""
+    """One reply to :meth:`Bus.get`: ``ok`` False for an error reply (``payload`` its text);
+    ``replier`` names the session that answered (its zenoh id; "" when zenoh does not say)."""
 
     key: str
     payload: bytes
     ok: bool
+    replier: str = ""
+
+
+class Receiver(Protocol):
+    """Where a subscription delivers (an :class:`Inbox`): :meth:`push` is called on zenoh's
+    thread (or the putting one), so it only copies or counts."""
+
+    def push(self, item: Received) -> None: ...
+
+
+def received(sample: zenoh.Sample) -> Received:
+    """A zenoh sample as a :class:`Received` (its payload copied)."""
+    return Received(str(sample.key_expr), sample.payload.to_bytes(),
+                    sample.kind == zenoh.SampleKind.DELETE)
+
+
+def zenoh_reply(reply: zenoh.Reply) -> Reply:
+    """A zenoh reply as a :class:`Reply` (its payload copied, its replier's zenoh id)."""
+    replier = reply.replier_id
+    by = "" if replier is None else str(replier.zid)
+    if reply.ok is not None:
+        return Reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True, by)
+    err = reply.err
+    return Reply("", err.payload.to_bytes() if err else b"", False, by)
 
 
 class Wakeup:
@@ -183,8 +213,7 @@ class Inbox:
 
     def callback(self, sample: zenoh.Sample) -> None:
         """The zenoh handler: copy and enqueue, nothing else."""
-        self.push(Received(str(sample.key_expr), sample.payload.to_bytes(),
-                           sample.kind == zenoh.SampleKind.DELETE))
+        self.push(received(sample))
 
     def get(self, timeout: float) -> Received | None:
         """The next item, waiting up to ``timeout`` s (0: only what is already there)."""
@@ -523,10 +552,6 @@ class _Wiring:
         self.health_source.publishers[topic] = pub
         return pub
 
-    def _health_responder(self) -> HealthResponder:
-        self._health = HealthResponder(keys.health(self.rig, self.service), self.health)
-        return self._health
-
     def _close_health(self) -> None:
         if self._health is not None:
             self._health.close()
@@ -588,10 +613,8 @@ class ZenohBus(_Wiring):
             self.session.close()
 
     def declare_alive(self) -> None:
-        responder = self._health_responder()
-        self._declared.append(self.session.declare_queryable(responder.key, responder.callback))
-        self._declared.append(self.session.liveliness().declare_token(
-            keys.alive(self.rig, self.service, os.getpid())))
+        self._health, declared = declare_presence(self.session, self.health_source)
+        self._declared += declared
 
     def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
         replies = self.session.liveliness().get(keys.alive(self.rig, service), timeout=timeout)
@@ -621,14 +644,8 @@ class ZenohBus(_Wiring):
         self._declared.append(sub)
 
     def get(self, topic: str, *, parameters: str = "", timeout: float = 5.0) -> list[Reply]:
-        out = []
-        for reply in self.session.get(_selector(self.rig, topic, parameters), timeout=timeout):
-            if reply.ok is not None:
-                out.append(Reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True))
-            else:
-                err = reply.err
-                out.append(Reply("", err.payload.to_bytes() if err else b"", False))
-        return out
+        return [zenoh_reply(reply) for reply in
+                self.session.get(_selector(self.rig, topic, parameters), timeout=timeout)]
 
 
 def reply_on(query: Query, key: str, payload: bytes) -> bool:
@@ -643,13 +660,30 @@ def reply_on(query: Query, key: str, payload: bytes) -> bool:
     return False
 
 
+def _serve_health(session: zenoh.Session, source: HealthSource
+                  ) -> tuple[HealthResponder, zenoh.Queryable[None]]:
+    responder = HealthResponder(keys.health(source.rig, source.service), source.health)
+    return responder, session.declare_queryable(responder.key, responder.callback)
+
+
+def declare_presence(session: zenoh.Session, source: HealthSource
+                     ) -> tuple[HealthResponder, list[Any]]:
+    """Answer ``meshguard/<rig>/health/<service>`` from ``source`` (on the responder's
+    thread), then declare the liveliness token ``meshguard/<rig>/alive/<service>/<pid>``, so a
+    live token means the health query is answered: the one place a zenoh token is declared.
+    Returns the responder (close it) and the queryable and token (undeclare them, the token
+    first)."""
+    responder, queryable = _serve_health(session, source)
+    token = session.liveliness().declare_token(
+        keys.alive(source.rig, source.service, os.getpid()))
+    return responder, [queryable, token]
+
+
 @contextlib.contextmanager
 def serving_health(session: zenoh.Session, source: HealthSource) -> Iterator[HealthResponder]:
-    """Answer ``meshguard/<rig>/health/<service>`` from ``source`` on ``session`` (a service
-    that holds a plain session, not a :class:`ZenohBus`) until the block ends; declare the
-    liveliness token inside it."""
-    responder = HealthResponder(keys.health(source.rig, source.service), source.health)
-    queryable = session.declare_queryable(responder.key, responder.callback)
+    """Answer ``meshguard/<rig>/health/<service>`` from ``source`` on a plain ``session``
+    until the block ends (no token: :func:`declare_presence` declares both)."""
+    responder, queryable = _serve_health(session, source)
     try:
         yield responder
     finally:
@@ -677,12 +711,14 @@ def _intersects(a: str, b: str) -> bool:
 
 class MemoryQuery:
     """A query on a :class:`MemoryNetwork`, answered like a ``zenoh.Query``: replies must
-    intersect its key expression; leaving the ``with`` block (or :meth:`drop`) finalises it."""
+    intersect its key expression and carry the answering bus's ``replier`` id; leaving the
+    ``with`` block (or :meth:`drop`) finalises it."""
 
-    def __init__(self, key_expr: str, parameters: str) -> None:
+    def __init__(self, key_expr: str, parameters: str, replier: str = "") -> None:
         self.key_expr = key_expr
         self.parameters: dict[str, str] = dict(
             part.partition("=")[::2] for part in parameters.split(";") if part)
+        self.replier = replier
         self.replies: list[Reply] = []
         self.done = threading.Event()
 
@@ -691,10 +727,10 @@ class MemoryQuery:
         if not _intersects(key, self.key_expr):
             raise zenoh.ZError(f"Attempted to reply on `{key}`, which does not intersect "
                                f"with query `{self.key_expr}`")
-        self.replies.append(Reply(key, bytes(payload), True))
+        self.replies.append(Reply(key, bytes(payload), True, self.replier))
 
     def reply_err(self, payload: bytes) -> None:
-        self.replies.append(Reply("", bytes(payload), False))
+        self.replies.append(Reply("", bytes(payload), False, self.replier))
 
     def drop(self) -> None:
         self.done.set()
@@ -706,15 +742,27 @@ class MemoryQuery:
         self.drop()
 
 
+MemoryQueryable = tuple[str, QueryInbox, str]  # key expression, inbox, replier id
+TokenWatcher = Callable[[str, bool], None]  # (token key, present)
+
+
+def memory_id() -> str:
+    """A fresh id for a bus on a :class:`MemoryNetwork` (what a zenoh session's id is to
+    its replies)."""
+    return secrets.token_hex(16)
+
+
 @dataclass
 class MemoryNetwork:
     """The in-process stand-in for a router: every :class:`MemoryBus` made by :meth:`bus`
     sees the others' puts (delivered synchronously, in the putting thread), queryables and
-    liveliness tokens. Key expressions match as in zenoh (``*``, ``**``)."""
+    liveliness tokens; a token watcher hears tokens come and go (in the declaring thread).
+    Key expressions match as in zenoh (``*``, ``**``)."""
 
-    subscribers: list[tuple[str, Inbox]] = field(default_factory=list)
-    queryables: list[tuple[str, QueryInbox]] = field(default_factory=list)
+    subscribers: list[tuple[str, Receiver]] = field(default_factory=list)
+    queryables: list[MemoryQueryable] = field(default_factory=list)
     tokens: list[str] = field(default_factory=list)
+    watchers: list[tuple[str, TokenWatcher]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def bus(self, rig: str, service: str) -> MemoryBus:
@@ -731,9 +779,10 @@ class MemoryNetwork:
         finalised it, as a zenoh ``get`` does (an unanswered one yields an error reply)."""
         key, _, parameters = selector.partition("?")
         with self.lock:
-            targets = [inbox for expr, inbox in self.queryables if _intersects(expr, key)]
-        queries = [MemoryQuery(key, parameters) for _ in targets]
-        for inbox, query in zip(targets, queries, strict=True):
+            targets = [(inbox, replier) for expr, inbox, replier in self.queryables
+                       if _intersects(expr, key)]
+        queries = [MemoryQuery(key, parameters, replier) for _, replier in targets]
+        for (inbox, _), query in zip(targets, queries, strict=True):
             inbox.callback(query)
         deadline = time.monotonic() + timeout
         out: list[Reply] = []
@@ -747,6 +796,56 @@ class MemoryNetwork:
         with self.lock:
             return [token for token in self.tokens if _intersects(selector, token)]
 
+    def watch(self, selector: str, on_change: TokenWatcher, *, history: bool
+              ) -> tuple[str, TokenWatcher]:
+        """Call ``on_change(token, present)`` as tokens matching ``selector`` come and go
+        (with ``history``, first for those live now); the entry to :meth:`withdraw`."""
+        entry = (selector, on_change)
+        with self.lock:
+            self.watchers.append(entry)
+            present = [t for t in self.tokens if _intersects(selector, t)] if history else []
+        for token in present:
+            on_change(token, True)
+        return entry
+
+    def declare_presence(self, source: HealthSource, replier: str
+                         ) -> tuple[HealthResponder, MemoryQueryable, str]:
+        """The twin of :func:`declare_presence`: the health queryable answered from
+        ``source``, then the token; returns the responder and what to :meth:`withdraw`."""
+        responder = HealthResponder(keys.health(source.rig, source.service), source.health)
+        entry: MemoryQueryable = (responder.key, responder, replier)
+        token = keys.alive(source.rig, source.service, os.getpid())
+        with self.lock:
+            self.queryables.append(entry)
+            self.tokens.append(token)
+        self._tell(token, True)
+        return responder, entry, token
+
+    def withdraw(self, *, subscribed: Iterable[tuple[str, Receiver]] = (),
+                 queryables: Iterable[MemoryQueryable] = (), tokens: Iterable[str] = (),
+                 watchers: Iterable[tuple[str, TokenWatcher]] = ()) -> None:
+        """Remove what a bus declared (its tokens' watchers hear them go)."""
+        gone = list(tokens)
+        with self.lock:
+            _remove(self.subscribers, subscribed)
+            _remove(self.queryables, queryables)
+            _remove(self.watchers, watchers)
+            for token in gone:
+                self.tokens.remove(token)
+        for token in gone:
+            self._tell(token, False)
+
+    def _tell(self, token: str, present: bool) -> None:
+        with self.lock:
+            watching = [w for selector, w in self.watchers if _intersects(selector, token)]
+        for on_change in watching:
+            on_change(token, present)
+
+
+def _remove(entries: list[T], own: Iterable[T]) -> None:
+    mine = list(own)
+    entries[:] = [e for e in entries if e not in mine]
+
 
 class MemoryBus(_Wiring):
     """A :class:`Bus` on a :class:`MemoryNetwork` (no zenoh session, no threads)."""
@@ -754,8 +853,9 @@ class MemoryBus(_Wiring):
     def __init__(self, network: MemoryNetwork, rig: str, service: str) -> None:
         super().__init__(rig, service)
         self.network = network
-        self._subscribed: list[tuple[str, Inbox]] = []
-        self._queryables: list[tuple[str, QueryInbox]] = []
+        self.zid = memory_id()
+        self._subscribed: list[tuple[str, Receiver]] = []
+        self._queryables: list[MemoryQueryable] = []
         self._tokens: list[str] = []
 
     def __enter__(self) -> MemoryBus:
@@ -763,12 +863,8 @@ class MemoryBus(_Wiring):
 
     def close(self) -> None:
         self._close_health()
-        net = self.network
-        with net.lock:
-            net.subscribers[:] = [s for s in net.subscribers if s not in self._subscribed]
-            net.queryables[:] = [q for q in net.queryables if q not in self._queryables]
-            for token in self._tokens:
-                net.tokens.remove(token)
+        self.network.withdraw(subscribed=self._subscribed, queryables=self._queryables,
+                              tokens=self._tokens)
         self._subscribed.clear()
         self._queryables.clear()
         self._tokens.clear()
@@ -778,14 +874,14 @@ class MemoryBus(_Wiring):
 
     def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
         self._attach(inbox)
-        entry = (keys.topic(rig or self.rig, topic), inbox)
+        entry: tuple[str, Receiver] = (keys.topic(rig or self.rig, topic), inbox)
         self._subscribed.append(entry)
         with self.network.lock:
             self.network.subscribers.append(entry)
 
     def queryable(self, topic: str, inbox: QueryInbox) -> None:
         self._attach(inbox)
-        entry = (keys.topic(self.rig, topic), inbox)
+        entry = (keys.topic(self.rig, topic), inbox, self.zid)
         self._queryables.append(entry)
         with self.network.lock:
             self.network.queryables.append(entry)
@@ -794,14 +890,10 @@ class MemoryBus(_Wiring):
         return self.network.get(_selector(self.rig, topic, parameters), timeout)
 
     def declare_alive(self) -> None:
-        responder = self._health_responder()
-        entry: tuple[str, QueryInbox] = (responder.key, responder)
+        self._health, entry, token = self.network.declare_presence(self.health_source,
+                                                                   self.zid)
         self._queryables.append(entry)
-        token = keys.alive(self.rig, self.service, os.getpid())
         self._tokens.append(token)
-        with self.network.lock:
-            self.network.queryables.append(entry)
-            self.network.tokens.append(token)
 
     def alive(self, service: str = "*", *, timeout: float = 1.0) -> list[tuple[str, int]]:
         return _alive_pairs(self.network.live(keys.alive(self.rig, service)))

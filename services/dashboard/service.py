@@ -1,7 +1,8 @@
 """``meshguard run dashboard``: the live web dashboard, a read-only subscriber of every rig.
 
-One zenoh session feeds the rig views (``meshguard.services.rig_feed``: subscriptions, history and
-sensor-info queries, liveliness; nothing is published). A Bokeh server runs in this process on
+One read-only viewer bus (``meshguard.common.transport.viewer``) feeds the rig views
+(``meshguard.services.rig_feed``: subscriptions, history and sensor-info queries, liveliness;
+nothing is published). A Bokeh server runs in this process on
 its own thread and tornado IOLoop: every ``PUMP_MS`` a loop callback drains the bounded inboxes
 into the views within a time budget (what it cannot take in time is dropped and counted), and
 each page redraws from the views (``app.DashboardDoc``), decimated. Everything the views hold
@@ -13,11 +14,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import threading
 from pathlib import Path
 
-import zenoh
 from bokeh.application import Application
 from bokeh.application.handlers.function import FunctionHandler
 from bokeh.document import Document
@@ -25,9 +24,7 @@ from bokeh.server.server import Server
 from tornado.ioloop import IOLoop, PeriodicCallback
 
 from meshguard.common.config import Config
-from meshguard.common.transport.bus import serving_health
-from meshguard.common.transport.credentials import open_session_as
-from meshguard.common.wire import keys
+from meshguard.common.transport.viewer import ViewerBus, ZenohViewerBus
 from meshguard.services.rig_feed import RigFeed
 from meshguard.services.rig_view import RigView
 
@@ -42,9 +39,9 @@ START_TIMEOUT_S = 15.0
 class Hub:
     """The rig views and the feed behind every page (IOLoop thread only)."""
 
-    def __init__(self, cfg: Config, session: zenoh.Session) -> None:
+    def __init__(self, cfg: Config, bus: ViewerBus) -> None:
         self.cfg = cfg
-        self.feed = RigFeed(session, "dashboard", new_view=self.new_view)
+        self.feed = RigFeed(bus, "dashboard", new_view=self.new_view)
         self.feed.on_alert = lambda alert, live: log.info(
             "%s alert %s (%s, rev %d)", "live" if live else "stored", alert.id, alert.severity,
             alert.rev)
@@ -115,23 +112,18 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
     """Serve the dashboard on ``cfg.bus.dashboard_port`` until ``stop``, connected as the
     read-only identity from ``credentials``."""
     port = cfg.bus.dashboard_port
-    with open_session_as("dashboard", cfg.bus.router_endpoint, credentials, stop=stop,
-                         log=log) as session:
-        hub = Hub(cfg, session)
+    with ZenohViewerBus(cfg.bus.router_endpoint, "dashboard", credentials, stop=stop) as bus:
+        hub = Hub(cfg, bus)
         web = WebServer(hub, address, port)
         try:
             web.start()
         except OSError as exc:
             log.error("cannot serve on %s:%d: %s", address, port, exc)
             return 1
-        with serving_health(session, hub.feed.health_source(cfg.rig, "dashboard")):
-            token = session.liveliness().declare_token(
-                keys.alive(cfg.rig, "dashboard", os.getpid()))
-            log.info("dashboard serving http://%s:%d/ for every rig on %s", address, port,
-                     cfg.bus.router_endpoint)
-            stop.wait()
-            web.stop()
-            hub.feed.close()
-            token.undeclare()
+        bus.declare_alive(hub.feed.health_source(cfg.rig, "dashboard"))
+        log.info("dashboard serving http://%s:%d/ for every rig on %s", address, port,
+                 cfg.bus.router_endpoint)
+        stop.wait()
+        web.stop()
     return 0
 

@@ -29,7 +29,6 @@ The exporter's own counts (``meshguard_exporter_rejected_messages_total``,
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import typing
 from collections import Counter
@@ -41,8 +40,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector, CollectorRegistry
 
 from meshguard.common.config import Config
-from meshguard.common.transport.bus import serving_health
-from meshguard.common.transport.credentials import open_session_as
+from meshguard.common.transport.viewer import ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Mode
 from meshguard.services.rig_feed import RigFeed
@@ -139,9 +137,8 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
     read-only identity from ``credentials``."""
     port = cfg.bus.exporter_port
     lock = threading.Lock()
-    with open_session_as("exporter", cfg.bus.router_endpoint, credentials, stop=stop,
-                         log=log) as session:
-        feed = RigFeed(session, "exporter", topics=TOPICS, new_view=lambda rig: RigView(
+    with ZenohViewerBus(cfg.bus.router_endpoint, "exporter", credentials, stop=stop) as bus:
+        feed = RigFeed(bus, "exporter", topics=TOPICS, new_view=lambda rig: RigView(
             rig, teeth=cfg.gear.teeth, gravity_m_per_s2=cfg.sensors.gravity_m_per_s2))
         registry = CollectorRegistry(auto_describe=False)
         registry.register(RigCollector(feed, lock))
@@ -149,20 +146,15 @@ def run(cfg: Config, stop: threading.Event, credentials: Path, *,
             server, thread = start_http_server(port, addr=address, registry=registry)
         except OSError as exc:
             log.error("cannot serve on %s:%d: %s", address, port, exc)
-            feed.close()
             return 1
-        with serving_health(session, feed.health_source(cfg.rig, "exporter")):
-            token = session.liveliness().declare_token(keys.alive(cfg.rig, "exporter",
-                                                                  os.getpid()))
-            log.info("exporter serving http://%s:%d/metrics for every rig on %s", address,
-                     port, cfg.bus.router_endpoint)
-            try:
-                while not stop.wait(PUMP_S):
-                    with lock:
-                        feed.pump(PUMP_BUDGET_S)
-            finally:
-                server.shutdown()
-                thread.join(timeout=5)
-                token.undeclare()
-                feed.close()
+        bus.declare_alive(feed.health_source(cfg.rig, "exporter"))
+        log.info("exporter serving http://%s:%d/metrics for every rig on %s", address, port,
+                 cfg.bus.router_endpoint)
+        try:
+            while not stop.wait(PUMP_S):
+                with lock:
+                    feed.pump(PUMP_BUDGET_S)
+        finally:
+            server.shutdown()
+            thread.join(timeout=5)
     return 0

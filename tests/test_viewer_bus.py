@@ -1,0 +1,192 @@
+"""The read-only tools' :class:`~meshguard.common.transport.viewer.ViewerBus`: every behaviour
+they rely on, run on the in-memory network and on a real zenoh router alike (the ``net``
+fixture: services on :class:`Bus`\\ es, the tool on a viewer bus beside them)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from meshguard.common.transport.bus import (
+    Bus,
+    HealthSource,
+    Inbox,
+    MemoryNetwork,
+    QueryInbox,
+    Received,
+    Reply,
+    ZenohBus,
+)
+from meshguard.common.transport.viewer import (
+    Alive,
+    MemoryViewerBus,
+    ViewerBus,
+    ZenohViewerBus,
+    wait_alive,
+)
+from meshguard.common.wire import keys
+from meshguard.common.wire.messages import Health, Metrics, decode
+
+TIMEOUT_S = 10.0
+HISTORY = f"{keys.MONITOR_ALERT_HISTORY}/**"
+
+
+def until(predicate: Callable[[], object], timeout: float = TIMEOUT_S) -> None:
+    """Wait for ``predicate`` with a deadline (a real router needs a moment to route a new
+    declaration; the memory network has it at once)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s")
+        time.sleep(0.01)
+
+
+@dataclass
+class Net:
+    """Services' buses and tools' viewer buses on one network (memory, or one real router
+    with each identity's access control); all closed at teardown."""
+
+    kind: str
+    endpoint: str
+    creds: Path
+    network: MemoryNetwork = field(default_factory=MemoryNetwork)
+    made: list[Bus | ViewerBus] = field(default_factory=list)
+    answerers: list[Answerer] = field(default_factory=list)
+
+    def bus(self, service: str, rig: str = "rig1") -> Bus:
+        bus: Bus = (self.network.bus(rig, service) if self.kind == "memory"
+                    else ZenohBus(self.endpoint, rig, service, self.creds))
+        self.made.append(bus)
+        return bus
+
+    def viewer(self, service: str) -> ViewerBus:
+        viewer: ViewerBus = (MemoryViewerBus(self.network, service) if self.kind == "memory"
+                             else ZenohViewerBus(self.endpoint, service, self.creds))
+        self.made.append(viewer)
+        return viewer
+
+    def answering(self, bus: Bus, topic: str, replies: list[tuple[str, bytes]]) -> Answerer:
+        """``bus`` answers every query on ``topic`` with ``replies`` (key, payload), on a
+        thread of its own, until teardown."""
+        answerer = Answerer(bus, topic, replies)
+        self.answerers.append(answerer)
+        return answerer
+
+    def close(self) -> None:
+        for answerer in self.answerers:
+            answerer.stop()
+        for made in reversed(self.made):
+            made.close()
+
+
+class Answerer:
+    """A service's queryable answered by its own thread, as a service answers."""
+
+    def __init__(self, bus: Bus, topic: str, replies: list[tuple[str, bytes]]) -> None:
+        self.bus, self.replies = bus, replies
+        self.queries = QueryInbox()
+        self._stop = threading.Event()
+        bus.queryable(topic, self.queries)
+        self._thread = threading.Thread(target=self._serve, name=f"answer {topic}")
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            self.bus.wait(self._stop, TIMEOUT_S)
+            for query in self.queries.drain():
+                with query:
+                    for key, payload in self.replies:
+                        query.reply(key, payload)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=TIMEOUT_S)
+
+
+@pytest.fixture(params=["memory", "zenoh"])
+def net(request: pytest.FixtureRequest, creds: Path) -> Iterator[Net]:
+    endpoint = request.getfixturevalue("router") if request.param == "zenoh" else ""
+    made = Net(request.param, endpoint, creds)
+    yield made
+    made.close()
+
+
+def live(viewer: ViewerBus, net: Net, service: str) -> None:
+    """Declare ``viewer``'s presence as ``service`` of rig1 and wait until a service's bus
+    sees it: from then on the router routes puts to the viewer's subscriptions."""
+    viewer.declare_alive(HealthSource("rig1", service))
+    probe = net.bus("monitor")
+    until(lambda: any(s == service for s, _ in probe.alive(service)))
+
+
+def test_a_viewer_hears_every_rig_and_serves_its_own_health(net: Net) -> None:
+    viewer = net.viewer("dashboard")
+    metrics, other = Inbox("dashboard"), Inbox("dashboard-tfd")
+    viewer.subscribe(keys.topic("*", keys.MONITOR_METRICS), metrics)
+    viewer.subscribe(keys.topic("*", keys.MONITOR_TFD), other)
+    live(viewer, net, "dashboard")
+    for rev, rig in enumerate(("rig1", "rig2")):
+        net.bus("monitor", rig).publisher(keys.MONITOR_METRICS, control=False).send(
+            Metrics, rev=rev, values={"rms_m_per_s2": 1.0})
+    items: list[Received] = []
+    until(lambda: items.extend(metrics.drain()) or len(items) == 2)
+    got = [metrics.decode(item, Metrics) for item in items]
+    assert sorted((m.rig, m.rev) for m in got if m is not None) == [("rig1", 0), ("rig2", 1)]
+    assert not other.peek()
+    [reply] = net.viewer("alerts").get(keys.health("rig1", "dashboard"))
+    assert decode(reply.payload, Health, key=reply.key).service == "dashboard"
+
+
+def test_every_reply_names_its_answerer_and_none_is_consolidated_away(net: Net) -> None:
+    """Two sessions answer one key: the viewer gets both replies, each with its session's id
+    (the judgement of a history needs them all: common/wire/history.py)."""
+    key = keys.history_reply("rig1", 0)
+    first, second = net.bus("monitor"), net.bus("monitor")
+    net.answering(first, HISTORY, [(key, b"first")])
+    net.answering(second, HISTORY, [(key, b"second")])
+    viewer = net.viewer("alerts")
+    selector = keys.topic("*", HISTORY)
+    replies: list[Reply] = []
+
+    def both_answer() -> bool:  # once the router has routed both queryables
+        replies[:] = viewer.get(selector)
+        return len(replies) == 2
+    until(both_answer)
+    assert sorted(r.payload for r in replies if r.ok) == [b"first", b"second"]
+    repliers = {r.payload: r.replier for r in replies}
+    assert repliers[b"first"] and repliers[b"second"] and len(set(repliers.values())) == 2
+    done = threading.Event()
+    asked: list[list[Reply]] = []
+    viewer.query(selector, lambda got: (asked.append(got), done.set()), timeout=TIMEOUT_S)
+    assert done.wait(TIMEOUT_S)
+    assert len(asked) == 1 and sorted(asked[0], key=lambda r: r.payload) == sorted(
+        replies, key=lambda r: r.payload)
+
+
+def test_a_viewer_watches_tokens_come_and_go(net: Net) -> None:
+    early = net.bus("controller")
+    early.declare_alive()
+    viewer = net.viewer("dashboard")
+    until(lambda: viewer.alive(service="controller"))
+    changes: list[tuple[Alive, bool]] = []
+    viewer.watch_alive(keys.alive("*", "*"), lambda token, up: changes.append((token, up)),
+                       history=True)
+    until(lambda: changes)  # the token live before the watch began
+    late = net.bus("allocator", "rig2")
+    late.declare_alive()
+    until(lambda: len(changes) == 2)
+    late.close()
+    until(lambda: len(changes) == 3)
+    pid = os.getpid()
+    assert changes == [(Alive("rig1", "controller", pid), True),
+                       (Alive("rig2", "allocator", pid), True),
+                       (Alive("rig2", "allocator", pid), False)]
+    assert viewer.alive() == {Alive("rig1", "controller", pid)}
+    assert wait_alive(viewer, {("rig1", "controller"), ("rig2", "allocator")},
+                      timeout_s=0.3) == {("rig2", "allocator")}
