@@ -32,7 +32,7 @@ from meshguard.common.monitoring import delivery
 from meshguard.common.monitoring.delivery import Mark
 from meshguard.common.transport.bus import HealthSource, Inbox
 from meshguard.common.transport.viewer import Alive, ViewerBus, ZenohViewerBus
-from meshguard.common.wire import keys
+from meshguard.common.wire import history, keys
 from meshguard.common.wire.messages import Alert, MessageError, decode
 from meshguard.services import credentials_cmd
 from meshguard.services.rig_feed import history_selector
@@ -135,11 +135,14 @@ class Notifier:
         return 0
 
     def catch_up(self, bus: ViewerBus, rig: str, stop: threading.Event) -> None:
-        """Deliver the stored alerts of ``rig`` (or ``*``) past the marks."""
+        """Deliver the stored alerts of ``rig`` (or ``*``) past the marks; a rig whose
+        history came from more than one session delivers none of it (logged)."""
+        judged = history.judge([r for r in bus.get(history_selector(rig),
+                                                   timeout=HISTORY_TIMEOUT_S) if r.ok])
+        for conflict in judged.conflicts:
+            log.error("%s", conflict.describe())
         stored = []
-        for reply in bus.get(history_selector(rig), timeout=HISTORY_TIMEOUT_S):
-            if not reply.ok:
-                continue
+        for reply in judged.kept():
             try:
                 stored.append(decode(reply.payload, Alert))
             except MessageError as exc:

@@ -8,6 +8,11 @@ history (when the rig is first seen and whenever a monitor comes up) and its ``s
 (whenever a sensor node comes up). The bus's callbacks only copy into bounded inboxes and
 queues; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
 
+A history is taken from one monitor only (issue 15): the replies to each history query are
+judged whole (:func:`meshguard.common.wire.history.judge`), and a rig whose replies came from
+more than one session gets none of them merged; its view names the conflict
+(:attr:`RigView.history_conflict`) until a later history of that rig comes from one answerer.
+
 It never falls behind the bus: alerts are always taken whole, everything else within a time
 budget per pump, and what is left over is discarded and counted in :attr:`RigFeed.dropped`
 (with what the inboxes overflowed).
@@ -19,10 +24,11 @@ import itertools
 import queue
 import time
 from collections.abc import Callable, Iterable
+from functools import partial
 
 from meshguard.common.transport.bus import HealthSource, Inbox, Received, Reply
 from meshguard.common.transport.viewer import Alive, ViewerBus
-from meshguard.common.wire import keys
+from meshguard.common.wire import history, keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
     Alert,
@@ -70,13 +76,15 @@ class RigFeed:
         self.replies = Inbox(f"{service}-replies", maxsize)
         self.stream = Inbox(service, maxsize)
         self._alive: queue.Queue[tuple[Alive, bool]] = queue.Queue(maxsize)
+        # finished queries: (a history query?, its replies)
+        self._answers: queue.Queue[tuple[bool, list[Reply]]] = queue.Queue(maxsize)
         self.dropped = 0  # messages discarded by the time budget
         self.on_alert: Callable[[Alert, bool], None] | None = None  # (alert, live) per new id
         for topic in topics:
             bus.subscribe(keys.topic(self.rig, topic),
                           self.alerts if topic == keys.MONITOR_ALERTS else self.stream)
         bus.watch_alive(keys.alive(self.rig, "*"), self._on_token, history=True)
-        self._query(history_selector(self.rig))
+        self._ask_history(self.rig)
 
     # -- the bus's callbacks (copy only) ----------------------------------------------------
     def _on_token(self, token: Alive, present: bool) -> None:
@@ -85,13 +93,19 @@ class RigFeed:
         except queue.Full:
             self.stream.overflow += 1
 
-    def _on_replies(self, replies: list[Reply]) -> None:
-        for reply in replies:
-            if reply.ok:
-                self.replies.push(Received(reply.key, reply.payload))
+    def _on_replies(self, of_history: bool, replies: list[Reply]) -> None:
+        try:
+            self._answers.put_nowait((of_history, replies))
+        except queue.Full:
+            self.replies.overflow += len(replies)
 
-    def _query(self, selector: str) -> None:
-        self.bus.query(selector, self._on_replies, timeout=QUERY_TIMEOUT_S)
+    def _ask_history(self, rig: str) -> None:
+        self.bus.query(history_selector(rig), partial(self._on_replies, True),
+                       timeout=QUERY_TIMEOUT_S)
+
+    def _ask_info(self, rig: str) -> None:
+        self.bus.query(keys.topic(rig, keys.SENSOR_INFO), partial(self._on_replies, False),
+                       timeout=QUERY_TIMEOUT_S)
 
     # -- the consumer's thread --------------------------------------------------------------
     @property
@@ -123,7 +137,7 @@ class RigFeed:
         found = self.views.get(rig)
         if found is None:
             found = self.views[rig] = self.new_view(rig)
-            self._query(history_selector(rig))
+            self._ask_history(rig)
         return found
 
     def pump(self, budget_s: float) -> None:
@@ -135,10 +149,16 @@ class RigFeed:
             except queue.Empty:
                 break
             self._token(token, present)
-        for item in self.replies.drain():
-            msg = self._decode_reply(item)
-            if msg is not None:
-                self._apply(item.key, msg, live=False)
+        while True:
+            try:
+                of_history, replies = self._answers.get_nowait()
+            except queue.Empty:
+                break
+            ok = [reply for reply in replies if reply.ok]
+            for reply in self._one_monitor(ok) if of_history else ok:
+                msg = self._decode_reply(Received(reply.key, reply.payload))
+                if msg is not None:
+                    self._apply(reply.key, msg, live=False)
         for item in self.alerts.drain():
             msg = self.alerts.decode(item, Alert)
             if msg is not None:
@@ -150,6 +170,20 @@ class RigFeed:
             msg = self.stream.decode_one_of(item, self._types(item.key))
             if msg is not None:
                 self._apply(item.key, msg, live=True)
+
+    def _one_monitor(self, replies: list[Reply]) -> list[Reply]:
+        """The replies of the rigs one session answered for; each conflict is counted (reason
+        ``history_conflict``, logged) and named in its rig's view."""
+        judged = history.judge(replies)
+        for conflict in judged.conflicts:
+            text = conflict.describe()
+            self.replies.rejects.add("history_conflict", text)
+            if conflict.rig:
+                self.view(conflict.rig).history_conflict = text
+        for rig in judged.replies:
+            if rig in self.views:
+                self.views[rig].history_conflict = None
+        return judged.kept()
 
     def _decode_reply(self, item: Received) -> Message | None:
         # replies carry the stored messages' own seq: no sequence check across them
@@ -182,6 +216,6 @@ class RigFeed:
     def _token(self, token: Alive, present: bool) -> None:
         self.view(token.rig).alive(token.service, token.pid, present)
         if present and token.service == "monitor":
-            self._query(history_selector(token.rig))
+            self._ask_history(token.rig)
         if present and token.service in SENSOR_NODES:
-            self._query(keys.topic(token.rig, keys.SENSOR_INFO))
+            self._ask_info(token.rig)

@@ -10,7 +10,9 @@ hands them to :meth:`RigView.apply`, liveliness changes to :meth:`RigView.alive`
 - the fused torsional acceleration of the last :data:`TRACE_REVS` revolutions
   (:meth:`RigView.trace`) and its order spectrum (:meth:`RigView.spectrum`);
 - the latest TFD image of each kernel and signal, the latest actuator drive;
-- the alerts, deduplicated by id (:class:`AlertBook`), and the services alive.
+- the alerts, deduplicated by id (:class:`AlertBook`), and the services alive;
+- why the stored alerts are not shown, when more than one session answered the rig's history
+  (:attr:`RigView.history_conflict`, common/wire/history.py).
 
 What it draws is decimated here, so a drawing costs the same at any bus rate:
 :func:`minmax_decimate` keeps a trace's extremes, :func:`peak_decimate` a spectrum's peaks and
@@ -249,6 +251,7 @@ class RigView:
         self.tfd: dict[tuple[str, str], TfdFrame] = {}
         self.drive: ActuatorDrive | None = None
         self.alerts = AlertBook()
+        self.history_conflict: str | None = None  # its history came from several answerers
         self.services: dict[str, set[int]] = {}
         self.received = 0
 

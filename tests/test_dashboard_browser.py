@@ -1,6 +1,7 @@
 """The dashboard in a real browser (Debian's chromium + chromium-driver, driven by Selenium)
 over a running system: every plot has data, the fault alert shows within 3 s with its angle,
-a page opened later shows the stored history, and the page's JS heap stays bounded.
+a page opened later shows the stored history, and the page's JS heap stays bounded; a history
+answered by two sessions is named on the page, not merged.
 
 Everything is asserted from the page itself: the Bokeh document's models as the browser holds
 them (``Bokeh.documents[0].get_model_by_name(...)``), not the server's logs. The screenshot
@@ -23,11 +24,13 @@ from typing import Any
 import pytest
 import zenoh
 
-from meshguard.common.transport.bus import Inbox
+from meshguard.common.transport.bus import Inbox, ZenohBus
+from meshguard.common.transport.viewer import ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, ControllerState, decode, decode_any
 from tests.conftest import Spawn, free_port, wait_alive
 from tests.test_monitor_process import start
+from tests.test_viewer_bus import HISTORY, Answerer, stored, until
 
 CHROMIUM, DRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
 ONSET = 60  # revolutions: 6 s at 10 × real time, the page is open by then
@@ -265,3 +268,34 @@ def test_page_heap_stays_bounded_over_60_s_at_10x(
     assert after <= 1.5 * before
     # 3 s at 10 ×, every time: it drops what it cannot draw instead of falling behind
     assert max(n for n, _ in lags) <= 300
+
+
+HISTORY_CONFLICT = """
+const doc = Bokeh.documents[0];
+const conflict = doc.get_model_by_name('history_conflict');
+return {visible: conflict.visible, text: conflict.text,
+        alert_ids: Array.from(doc.get_model_by_name('alerts').data.id)};
+"""
+
+
+def test_a_history_from_two_answerers_is_named_on_the_page_not_merged(
+        router: str, creds: Path, spawn: Spawn, client: zenoh.Session, browser: Any) -> None:
+    """rig1's history answered by the monitor (3 alerts) and by a second session with its
+    credentials (200 forged ones): the page names both sessions and lists no alert."""
+    with ZenohBus(router, "rig1", "monitor", creds) as monitor, \
+            ZenohBus(router, "rig1", "monitor", creds) as forger, \
+            ZenohViewerBus(router, "alerts", creds) as viewer:
+        answerers = [Answerer(monitor, HISTORY, stored("rig1", 3, said="real")),
+                     Answerer(forger, HISTORY, stored("rig1", 200, said="forged"))]
+        try:
+            until(lambda: len(viewer.get(keys.topic("rig1", HISTORY))) == 203)
+            open_page(browser, dashboard(spawn, router, client))
+            shown = wait_for("the conflict on the page", lambda: (
+                s := browser.execute_script(HISTORY_CONFLICT)) and s["visible"] and s, 60)
+            assert "stored alerts not shown" in shown["text"]
+            for bus in (monitor, forger):
+                assert str(bus.session.zid()) in shown["text"], shown["text"]
+            assert shown["alert_ids"] == []
+        finally:
+            for answerer in answerers:
+                answerer.stop()

@@ -31,7 +31,10 @@ from meshguard.common.transport.viewer import (
     wait_alive,
 )
 from meshguard.common.wire import keys
-from meshguard.common.wire.messages import Health, Metrics, decode
+from meshguard.common.wire.messages import Alert, Health, Metrics, decode
+from meshguard.services.notify import Notifier
+from meshguard.services.rig_feed import RigFeed
+from meshguard.services.rig_view import RigView
 
 TIMEOUT_S = 10.0
 HISTORY = f"{keys.MONITOR_ALERT_HISTORY}/**"
@@ -190,3 +193,69 @@ def test_a_viewer_watches_tokens_come_and_go(net: Net) -> None:
     assert viewer.alive() == {Alive("rig1", "controller", pid)}
     assert wait_alive(viewer, {("rig1", "controller"), ("rig2", "allocator")},
                       timeout_s=0.3) == {("rig2", "allocator")}
+
+
+def stored(rig: str, n: int, *, said: str) -> list[tuple[str, bytes]]:
+    """``n`` alerts of ``rig`` as a history queryable replies them (key, payload)."""
+    return [(keys.history_reply(rig, i), Alert(
+        rig=rig, seq=i, id=f"{rig}:sensor_gap:{i}:raise:{said}", kind="sensor_gap",
+        severity="warning", rev=i, message=said, evidence={}).encode()) for i in range(n)]
+
+
+def test_a_feed_shows_a_history_conflict_instead_of_merging(net: Net) -> None:
+    """A second session answers rig1's history with 200 forged alerts beside the monitor's 3:
+    the feed merges none of them, and the view names the conflict; once the forger is gone,
+    the history asked when the monitor comes up is merged and the conflict cleared."""
+    monitor, forger = net.bus("monitor"), net.bus("monitor")
+    net.answering(monitor, HISTORY, stored("rig1", 3, said="real"))
+    forged = net.answering(forger, HISTORY, stored("rig1", 200, said="forged"))
+    net.answering(net.bus("monitor", "rig2"), HISTORY, stored("rig2", 2, said="real"))
+    viewer = net.viewer("dashboard")
+    selector = keys.topic("*", HISTORY)
+    until(lambda: len(viewer.get(selector)) == 205)  # every answerer routed
+    repliers = {(a.rig, a.message): r.replier for r in viewer.get(selector)
+                if (a := decode(r.payload, Alert))}
+    feed = RigFeed(viewer, "dashboard", new_view=lambda rig: RigView(
+        rig, teeth=16, gravity_m_per_s2=9.81))
+
+    def pumped(what: Callable[[], object]) -> Callable[[], object]:
+        return lambda: feed.pump(1.0) or what()
+    until(pumped(lambda: "rig1" in feed.views and feed.views["rig1"].history_conflict
+                 and "rig2" in feed.views and len(feed.views["rig2"].alerts.by_id) == 2))
+    conflict = feed.views["rig1"].history_conflict
+    assert conflict is not None
+    assert repliers["rig1", "forged"] in conflict and repliers["rig1", "real"] in conflict
+    assert repliers["rig2", "real"] not in conflict
+    assert "200 replies" in conflict and "3 replies" in conflict
+    assert feed.views["rig1"].alerts.by_id == {}  # neither side's replies merged
+    assert feed.views["rig2"].history_conflict is None
+    assert feed.replies.rejects.counts["history_conflict"] >= 1
+    forged.stop()
+    forger.close()
+    until(lambda: len(viewer.get(keys.topic("rig1", HISTORY))) == 3)
+    monitor.declare_alive()  # the monitor comes up: its history is asked again
+    until(pumped(lambda: feed.views["rig1"].history_conflict is None))
+    assert sorted(a.message for a in feed.views["rig1"].alerts.by_id.values()) == ["real"] * 3
+
+
+class Posting(Notifier):
+    """A notifier whose webhook takes every alert (kept in :attr:`posted`)."""
+
+    def __init__(self, state: Path) -> None:
+        super().__init__("http://127.0.0.1:9/", "info", state, {})
+        self.posted: list[Alert] = []
+
+    def post(self, alert: Alert, stop: threading.Event) -> bool:
+        self.posted.append(alert)
+        return True
+
+
+def test_the_notifier_delivers_no_history_of_a_conflicting_rig(net: Net, tmp_path: Path) -> None:
+    net.answering(net.bus("monitor"), HISTORY, stored("rig1", 3, said="real"))
+    net.answering(net.bus("monitor"), HISTORY, stored("rig1", 200, said="forged"))
+    net.answering(net.bus("monitor", "rig2"), HISTORY, stored("rig2", 2, said="real"))
+    viewer = net.viewer("notify")
+    until(lambda: len(viewer.get(keys.topic("*", HISTORY))) == 205)
+    notifier = Posting(tmp_path / "notify.json")
+    notifier.catch_up(viewer, "*", threading.Event())
+    assert [(a.rig, a.rev) for a in notifier.posted] == [("rig2", 0), ("rig2", 1)]

@@ -17,8 +17,10 @@ alerts         the alert list, newest first                               replac
 clock          the first and last revolution of the trace                 replaced
 =============  =========================================================  ===============
 
-Divs ``status`` (revolution, dropped frames, rejected messages), ``banner`` (active alarms) and
-``services`` (liveliness and health) hold text.
+Divs ``status`` (revolution, dropped frames, rejected messages), ``banner`` (active alarms),
+``history_conflict`` (shown instead of the stored alerts when more than one session answered
+the rig's history: RigView.history_conflict) and ``services`` (liveliness and health) hold
+text.
 """
 
 from __future__ import annotations
@@ -88,6 +90,10 @@ class DashboardDoc:
         self.banner = Div(text="", name="banner", visible=False, width=2 * WIDTH,
                           styles={"background": SEVERITY_COLOUR["alarm"], "color": "white",
                                   "padding": "6px 10px", "font-weight": "bold"})
+        self.history_conflict = Div(text="", name="history_conflict", visible=False,
+                                    width=2 * WIDTH,
+                                    styles={"border": f"2px solid {SEVERITY_COLOUR['alarm']}",
+                                            "padding": "6px 10px"})
 
         self.trace = ColumnDataSource({"x": [], "y": []}, name="trace")
         trace = _figure(title="torsional acceleration (fused), the last revolutions",
@@ -196,6 +202,7 @@ class DashboardDoc:
         doc.add_root(column(
             row(self.title, self.select, self.status),
             self.banner,
+            self.history_conflict,
             row(trace, spectrum),
             row(*image_figs),
             row(error, command),
@@ -401,10 +408,15 @@ class DashboardDoc:
             self.threshold.visible = False
 
     def _alerts(self, view: RigView) -> bool:
-        """Send the alert list and banner if they changed; whether they did."""
+        """Send the alert list, banner and history conflict if they changed; whether they
+        did."""
         alerts = view.alerts.newest_first()[:ALERT_ROWS]
-        if not self._changed("alerts", tuple(a.id for a in alerts)):
+        if not self._changed("alerts", (tuple(a.id for a in alerts), view.history_conflict)):
             return False
+        conflict = view.history_conflict
+        self.history_conflict.visible = conflict is not None
+        self.history_conflict.text = "" if conflict is None else (
+            f"<b>stored alerts not shown</b>: {html.escape(conflict)}")
         self.alerts.data = {
             "id": [a.id for a in alerts], "rev": [a.rev for a in alerts],
             "severity": ["cleared" if a.cleared else a.severity for a in alerts],
