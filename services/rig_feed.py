@@ -1,11 +1,17 @@
 """Read-only bus feed into :class:`meshguard.services.rig_view.RigView`\\ s: subscribe, query,
 liveliness.
 
-A :class:`RigFeed` publishes nothing (a read-only identity suffices): it subscribes to the
-chosen topics of every rig matched by its selector, to the rigs' liveliness tokens, and queries
-each rig's alert history (when the rig is first seen and whenever a monitor comes up) and its
-``sensor/info`` (whenever a sensor node comes up). Zenoh callbacks only copy into bounded
-inboxes; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
+A :class:`RigFeed` publishes nothing (it reads through a
+:class:`~meshguard.common.transport.viewer.ViewerBus`): it subscribes to the chosen topics of
+every rig matched by its selector, to the rigs' liveliness tokens, and queries each rig's alert
+history (when the rig is first seen and whenever a monitor comes up) and its ``sensor/info``
+(whenever a sensor node comes up). The bus's callbacks only copy into bounded inboxes and
+queues; :meth:`RigFeed.pump`, called from the consumer's own thread, decodes and applies.
+
+A history is taken from one monitor only (issue 15): the replies to each history query are
+judged whole (:func:`meshguard.common.wire.history.judge`), and a rig whose replies came from
+more than one session gets none of them merged; its view names the conflict
+(:attr:`RigView.history_conflict`) until a later history of that rig comes from one answerer.
 
 It never falls behind the bus: alerts are always taken whole, everything else within a time
 budget per pump, and what is left over is discarded and counted in :attr:`RigFeed.dropped`
@@ -14,16 +20,15 @@ budget per pump, and what is left over is discarded and counted in :attr:`RigFee
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import queue
 import time
 from collections.abc import Callable, Iterable
+from functools import partial
 
-import zenoh
-
-from meshguard.common.transport.bus import HealthSource, Inbox, Received
-from meshguard.common.wire import keys
+from meshguard.common.transport.bus import HealthSource, Inbox, Received, Reply
+from meshguard.common.transport.viewer import Alive, ViewerBus
+from meshguard.common.wire import history, keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
     Alert,
@@ -56,48 +61,51 @@ def history_selector(rig: str) -> str:
 
 
 class RigFeed:
-    """Feeds a :class:`RigView` per rig from ``session`` (see the module docstring)."""
+    """Feeds a :class:`RigView` per rig from ``bus`` (see the module docstring)."""
 
     stream_limit = 1 << 16  # stream items looked at per pump (the rest wait for the next)
 
-    def __init__(self, session: zenoh.Session, service: str, *, rig: str = "*",
+    def __init__(self, bus: ViewerBus, service: str, *, rig: str = "*",
                  topics: Iterable[str] = tuple(TOPIC_TYPES),
                  new_view: Callable[[str], RigView], maxsize: int = 4096) -> None:
-        self.session = session
+        self.bus = bus
         self.rig = keys.check_rig(rig)
         self.new_view = new_view
         self.views: dict[str, RigView] = {}
         self.alerts = Inbox(f"{service}-alerts", maxsize)
         self.replies = Inbox(f"{service}-replies", maxsize)
         self.stream = Inbox(service, maxsize)
-        self._alive: queue.Queue[tuple[str, bool]] = queue.Queue(maxsize)
+        self._alive: queue.Queue[tuple[Alive, bool]] = queue.Queue(maxsize)
+        # finished queries: (a history query?, its replies)
+        self._answers: queue.Queue[tuple[bool, list[Reply]]] = queue.Queue(maxsize)
         self.dropped = 0  # messages discarded by the time budget
         self.on_alert: Callable[[Alert, bool], None] | None = None  # (alert, live) per new id
-        self._entities: list[object] = []
         for topic in topics:
-            inbox = self.alerts if topic == keys.MONITOR_ALERTS else self.stream
-            self._entities.append(
-                session.declare_subscriber(keys.topic(self.rig, topic), inbox.callback))
-        self._entities.append(session.liveliness().declare_subscriber(
-            keys.alive(self.rig, "*"), self._on_token, history=True))
-        self._query(history_selector(self.rig))
+            bus.subscribe(keys.topic(self.rig, topic),
+                          self.alerts if topic == keys.MONITOR_ALERTS else self.stream)
+        bus.watch_alive(keys.alive(self.rig, "*"), self._on_token, history=True)
+        self._ask_history(self.rig)
 
-    # -- zenoh callbacks (copy only) --------------------------------------------------------
-    def _on_token(self, sample: zenoh.Sample) -> None:
+    # -- the bus's callbacks (copy only) ----------------------------------------------------
+    def _on_token(self, token: Alive, present: bool) -> None:
         try:
-            self._alive.put_nowait((str(sample.key_expr),
-                                    sample.kind == zenoh.SampleKind.PUT))
+            self._alive.put_nowait((token, present))
         except queue.Full:
             self.stream.overflow += 1
 
-    def _on_reply(self, reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
-            self.replies.callback(reply.ok)
+    def _on_replies(self, of_history: bool, replies: list[Reply]) -> None:
+        try:
+            self._answers.put_nowait((of_history, replies))
+        except queue.Full:
+            self.replies.overflow += len(replies)
 
-    def _query(self, selector: str) -> None:
-        # no consolidation: every stored alert is its own reply, possibly all on one key
-        self.session.get(selector, self._on_reply, timeout=QUERY_TIMEOUT_S,
-                         consolidation=zenoh.ConsolidationMode.NONE)
+    def _ask_history(self, rig: str) -> None:
+        self.bus.query(history_selector(rig), partial(self._on_replies, True),
+                       timeout=QUERY_TIMEOUT_S)
+
+    def _ask_info(self, rig: str) -> None:
+        self.bus.query(keys.topic(rig, keys.SENSOR_INFO), partial(self._on_replies, False),
+                       timeout=QUERY_TIMEOUT_S)
 
     # -- the consumer's thread --------------------------------------------------------------
     @property
@@ -129,7 +137,7 @@ class RigFeed:
         found = self.views.get(rig)
         if found is None:
             found = self.views[rig] = self.new_view(rig)
-            self._query(history_selector(rig))
+            self._ask_history(rig)
         return found
 
     def pump(self, budget_s: float) -> None:
@@ -137,14 +145,20 @@ class RigFeed:
         deadline = time.monotonic() + budget_s
         while True:
             try:
-                key, present = self._alive.get_nowait()
+                token, present = self._alive.get_nowait()
             except queue.Empty:
                 break
-            self._token(key, present)
-        for item in self.replies.drain():
-            msg = self._decode_reply(item)
-            if msg is not None:
-                self._apply(item.key, msg, live=False)
+            self._token(token, present)
+        while True:
+            try:
+                of_history, replies = self._answers.get_nowait()
+            except queue.Empty:
+                break
+            ok = [reply for reply in replies if reply.ok]
+            for reply in self._one_monitor(ok) if of_history else ok:
+                msg = self._decode_reply(Received(reply.key, reply.payload))
+                if msg is not None:
+                    self._apply(reply.key, msg, live=False)
         for item in self.alerts.drain():
             msg = self.alerts.decode(item, Alert)
             if msg is not None:
@@ -156,6 +170,20 @@ class RigFeed:
             msg = self.stream.decode_one_of(item, self._types(item.key))
             if msg is not None:
                 self._apply(item.key, msg, live=True)
+
+    def _one_monitor(self, replies: list[Reply]) -> list[Reply]:
+        """The replies of the rigs one session answered for; each conflict is counted (reason
+        ``history_conflict``, logged) and named in its rig's view."""
+        judged = history.judge(replies)
+        for conflict in judged.conflicts:
+            text = conflict.describe()
+            self.replies.rejects.add("history_conflict", text)
+            if conflict.rig:
+                self.view(conflict.rig).history_conflict = text
+        for rig in judged.replies:
+            if rig in self.views:
+                self.views[rig].history_conflict = None
+        return judged.kept()
 
     def _decode_reply(self, item: Received) -> Message | None:
         # replies carry the stored messages' own seq: no sequence check across them
@@ -185,22 +213,9 @@ class RigFeed:
             return
         view.apply(msg)
 
-    def _token(self, key: str, present: bool) -> None:
-        try:
-            rig, service, pid = keys.parse_alive(key)
-        except ValueError:
-            return
-        view = self.view(rig)
-        view.alive(service, pid, present)
-        if present and service == "monitor":
-            self._query(history_selector(rig))
-        if present and service in SENSOR_NODES:
-            self._query(keys.topic(rig, keys.SENSOR_INFO))
-
-    def close(self) -> None:
-        for entity in reversed(self._entities):
-            undeclare = getattr(entity, "undeclare", None)
-            if undeclare is not None:
-                with contextlib.suppress(zenoh.ZError):  # gone with a lost router
-                    undeclare()
-        self._entities.clear()
+    def _token(self, token: Alive, present: bool) -> None:
+        self.view(token.rig).alive(token.service, token.pid, present)
+        if present and token.service == "monitor":
+            self._ask_history(token.rig)
+        if present and token.service in SENSOR_NODES:
+            self._ask_info(token.rig)
