@@ -15,6 +15,8 @@ Each family is a :class:`MeshGuardError` and also the built-in exception it alwa
     ├── RecordingError (sources.recordings)     a recording: source, format, channels, rate
     ├── LiveSourceError (sources.live_daq)      a live DAQ source spec or its driver
     ├── SourceShapeError (services.daq)         a source's rows the bridge cannot publish
+    ├── StoreError (services.monitor.store)     exit_status 1: the alert store failed (the
+    │                                           monitor reports it and goes on)
     ├── RouterUnavailable (transport.connect)   exit_status 1: no router answered in time
     └── DeviceError (services.daq.drivers)      exit_status 1: the DAQ hardware failed
 

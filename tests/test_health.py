@@ -89,6 +89,17 @@ def test_status_table_has_one_line_per_service() -> None:
     assert lines[2].endswith("(alive, but no health reply)")
 
 
+def test_status_says_when_the_monitors_alert_store_fails() -> None:
+    now = 31_000_000_000
+    failing = {**_health().__dict__, "counters": {"store_failed": 1, "store_pending": 3}}
+    rows = [{"rig": RIG, "service": "monitor", "pid": 5, "health": failing},
+            {"rig": RIG, "service": "allocator", "pid": 6, "health": {**_health().__dict__}}]
+    lines = health.table(rows, now)
+    assert "STORE FAILED: 30s ago: rejected (value): x" in lines[1]
+    assert "STORE FAILED" not in lines[2]
+    assert health.summary(failing, now)["store_failed"] is True
+
+
 def _ask(bus_factory: BusFactory, service: str) -> Health:
     asker = bus_factory("viewer")
     replies = [r for r in asker.get(f"{keys.HEALTH}/{service}", timeout=5.0) if r.ok]

@@ -9,7 +9,8 @@ One function per alert kind, so each text is written once:
   (samples lost), from :class:`~meshguard.common.monitoring.alert_flags.AlertFlags`;
 - :func:`tooth_fault` from :class:`~meshguard.common.monitoring.tooth_fault_policy.ToothVerdict`;
 - :func:`indicator_excursion` from
-  :class:`~meshguard.common.monitoring.indicator_baseline.ExcursionEvent`.
+  :class:`~meshguard.common.monitoring.indicator_baseline.ExcursionEvent`;
+- :func:`store_failed` from :class:`~meshguard.common.monitoring.store_guard.StoreReport`.
 
 A clearing is severity ``info``; evidence keeps only finite values (an undefined quantity is
 left out, never NaN). Pure: no bus, no clock.
@@ -25,6 +26,7 @@ from meshguard.common.monitoring import fault_detection as fd
 from meshguard.common.monitoring import indicator_baseline as ib
 from meshguard.common.monitoring.fault_detection import Change
 from meshguard.common.monitoring.monitor_signals import SEPARATOR
+from meshguard.common.monitoring.store_guard import StoreReport
 from meshguard.common.wire.messages import AlertKind, Severity
 
 
@@ -122,3 +124,20 @@ def indicator_excursion(e: ib.ExcursionEvent, policy: ib.ExcursionPolicy) -> Ale
         {f"{e.indicator}{SEPARATOR}{e.channel}": e.value, "baseline_median": e.baseline_median,
          "baseline_scale": e.baseline_scale, "scale_units": e.scale_units})
 
+
+
+def store_failed(report: StoreReport, rev: int) -> AlertDecision:
+    """The alert store failed (a warning: the alerts are still published live), or works
+    again; ``rev`` is the latest revolution the monitor has seen."""
+    moved = ("" if report.moved_to is None else
+             f" The corrupt file was moved aside to {report.moved_to}; a new store was started.")
+    lost = ("" if report.dropped == 0 else
+            f" {report.dropped} record(s) were dropped from the full queue: published, but "
+            "not in the history.")
+    return decide(
+        "store_failed", report.change, rev, "warning",
+        f"The alert store failed ({report.fault}: {report.detail}).{moved} Alerts are still "
+        f"published live, and kept until the store works again ({report.pending} record(s) "
+        f"waiting).{lost}",
+        f"The alert store works again: every waiting record is stored.{lost}",
+        {"pending": float(report.pending), "dropped": float(report.dropped)})

@@ -12,7 +12,11 @@ message. Names:
 - ``gaps``: messages missing by ``seq``; ``overflow``: samples dropped by a full inbox;
 - ``stream_restarts``: new sensor streams (a restarted sensor node) its revolution assembly
   started afresh on; ``incomplete_revs``: revolutions it could not complete;
-- whatever a service adds with ``Bus.add_counters`` (``late_drives``, …).
+- whatever a service adds with ``Bus.add_counters`` (``late_drives``, …); the monitor's alert
+  store: ``store_failed`` (1 while it fails: the ``store_failed`` alert is raised),
+  ``store_pending`` (records waiting to be stored), ``store_failures`` (failed attempts),
+  ``store_dropped`` (records dropped by the full queue), ``store_recovered`` (corrupt stores
+  moved aside), ``store_written`` (records stored).
 
 The last error is the later of the last WARNING/ERROR record logged under ``meshguard``
 (:class:`LastError`, one per process) and the last rejected message.
@@ -119,12 +123,14 @@ class Uptime:
 def summary(health: Mapping[str, Any], now_ns: int) -> dict[str, Any]:
     """The key figures of one health reply (a :class:`Health` as a dict, as ``status --json``
     prints it): uptime (s), ``rejected`` (over every reason), ``gaps``, ``overflow``,
-    ``stream_restarts``, the last error and its age (s, None without one)."""
+    ``stream_restarts``, ``store_failed`` (the monitor's alert store fails), the last error
+    and its age (s, None without one)."""
     c = health["counters"]
     t_ns = health.get("last_error_t_ns")
     return {"uptime_s": float(health["uptime_s"]),
             "rejected": int(sum(v for k, v in c.items() if k.startswith("rejected/"))),
             **{k: int(c.get(k, 0)) for k in ("gaps", "overflow", "stream_restarts")},
+            "store_failed": bool(c.get("store_failed", 0)),
             "last_error": health.get("last_error"),
             "last_error_age_s": None if t_ns is None else max(0.0, (now_ns - t_ns) / 1e9)}
 
@@ -143,7 +149,8 @@ def duration(seconds: float) -> str:
 
 def table(rows: Iterable[Mapping[str, Any]], now_ns: int, *, width: int = 64) -> list[str]:
     """The lines of ``meshguard status``, one per live service: rig, service, pid, uptime,
-    rejected, gaps and the last error with its age (cut to ``width`` characters), from rows
+    rejected, gaps and the last error with its age (cut to ``width`` characters; after
+    ``STORE FAILED:`` while the monitor's alert store fails), from rows
     with ``rig``, ``service``, ``pid`` and ``health`` (a :class:`Health` as a dict, or None:
     a live token without a health reply, which the line says)."""
     lines = [f"{'rig':12s} {'service':11s} {'pid':>7s} {'uptime':>7s} {'rejected':>8s} "
@@ -156,6 +163,8 @@ def table(rows: Iterable[Mapping[str, Any]], now_ns: int, *, width: int = 64) ->
         s = summary(row["health"], now_ns)
         error = ("-" if s["last_error"] is None
                  else f"{duration(s['last_error_age_s'])} ago: {s['last_error']}")
+        if s["store_failed"]:
+            error = f"STORE FAILED: {error}"
         if len(error) > width:
             error = error[:width - 1] + "…"
         lines.append(f"{start} {duration(s['uptime_s']):>7s} {s['rejected']:>8d} "

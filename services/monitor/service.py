@@ -18,10 +18,13 @@ Which baselines are used and where they came from is decided by
 ``--fresh-baseline``, the store's from an earlier run) and logged at start; a part that is not
 given is learned in this run and kept in the alert store.
 
-Alerts are stored (SQLite, ``monitor.data_dir``) before they are published, and served to late
-subscribers by the ``monitor/alerts/history`` queryable: selector parameters ``from_rev``,
-``to_rev`` (inclusive) and ``severity`` (minimum: info, warning, alarm); one reply per alert,
-in revolution order.
+Alerts are published first and then stored (SQLite in ``monitor.store_dir``, through
+``meshguard.services.monitor.store.StoreKeeper``): a store that fails -- full, read-only,
+corrupt, locked -- costs no live alert; it is reported by a ``store_failed`` warning (cleared
+when it works again) and in the health counters (``store_*``). The stored and the pending
+alerts are served to late subscribers by the ``monitor/alerts/history`` queryable: selector
+parameters ``from_rev``, ``to_rev`` (inclusive) and ``severity`` (minimum: info, warning,
+alarm); one reply per alert, in revolution order.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from typing import Any
 from meshguard.common.config import Config, ConfigError
 from meshguard.common.dsp.revolution import Revolution
 from meshguard.common.monitoring import indicator_baseline as ib
-from meshguard.common.monitoring.alert_wording import AlertDecision
+from meshguard.common.monitoring.alert_wording import AlertDecision, store_failed
 from meshguard.common.monitoring.monitor_baseline import BaselineChoice, choose_baseline
 from meshguard.common.monitoring.monitor_signals import FusionGeometry
 from meshguard.common.monitoring.pipeline import (
@@ -47,6 +50,7 @@ from meshguard.common.monitoring.pipeline import (
     MonitorPipeline,
     Step,
 )
+from meshguard.common.monitoring.store_guard import StoreGuard
 from meshguard.common.monitoring.tooth_fault_policy import ToothFaultPolicy
 from meshguard.common.transport.bus import Bus, Inbox, QueryInbox, SampleInbox, ZenohBus, reply_on
 from meshguard.common.wire import keys
@@ -60,7 +64,7 @@ from meshguard.common.wire.messages import (
 )
 from meshguard.services.sensor_stream import ask_layout
 
-from .store import AlertStore
+from .store import EarlierRun, IndicatorBaselineRecord, StoreKeeper, ToothBaselineRecord
 
 log = logging.getLogger("meshguard.monitor")
 IMAGE_ORDERS = 64  # rows of a published TFD image
@@ -113,12 +117,12 @@ def monitor_pipeline(cfg: Config) -> MonitorPipeline:
         layout_retry=LayoutRetry(INFO_RETRY_S, INFO_RETRY_MAX_S), image_orders=IMAGE_ORDERS)
 
 
-def load_choice(cfg: Config, store: AlertStore | None, *, fresh: bool) -> BaselineChoice:
-    """The baselines this monitor starts with (meshguard.common.monitoring.monitor_baseline;
-    ``store`` None: as
-    if it were empty); ConfigError (one line) for an unreadable or malformed
-    ``monitor.baseline_file``."""
-    mon, rig = cfg.monitor, cfg.rig
+def load_choice(cfg: Config, earlier: EarlierRun | None, *, fresh: bool, store: str = ""
+                ) -> BaselineChoice:
+    """The baselines this monitor starts with (meshguard.common.monitoring.monitor_baseline),
+    given what the store ``store`` holds of the earlier runs (None: as if it were empty);
+    ConfigError (one line) for an unreadable or malformed ``monitor.baseline_file``."""
+    mon = cfg.monitor
     file = mon.baseline_file or None
     text = None
     if file is not None and Path(file).exists():
@@ -126,17 +130,17 @@ def load_choice(cfg: Config, store: AlertStore | None, *, fresh: bool) -> Baseli
             text = Path(file).read_text()
         except OSError as exc:
             raise ConfigError(f"monitor.baseline_file = {file!r}: {exc.strerror}") from None
-    asked = store is not None and not fresh and file is None
-    try:
-        stored = store.load_indicator_baseline(rig) if asked and store else None
-    except ib.BaselineError as exc:
-        log.warning("the indicator baseline in the store is not used: %s", exc)
-        stored = None
+    asked = earlier if earlier is not None and not fresh and file is None else EarlierRun()
+    stored = None
+    if asked.indicators_json is not None:
+        try:
+            stored = ib.Baseline.from_json(asked.indicators_json)
+        except ib.BaselineError as exc:
+            log.warning("the indicator baseline in the store is not used: %s", exc)
     try:
         return choose_baseline(
             fresh=fresh, file=file, file_text=text, stored_indicators=stored,
-            stored_tooth=store.load_baseline(rig) if asked and store else None,
-            store="" if store is None else str(store.path), teeth=cfg.gear.teeth,
+            stored_tooth=asked.tooth, store=store, teeth=cfg.gear.teeth,
             samples_per_rev=cfg.gear.samples_per_rev, tsa_revs=mon.tsa_revs)
     except ib.BaselineError as exc:
         raise ConfigError(str(exc)) from None
@@ -159,8 +163,10 @@ class MonitorNode:
                                    channels=None)
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
-        self.store = AlertStore(cfg.monitor.store_dir.absolute() / "alerts.sqlite")
-        self.choice = load_choice(cfg, self.store, fresh=fresh_baseline)
+        self.store = StoreKeeper(cfg.monitor.store_dir.absolute() / "alerts.sqlite", bus.rig,
+                                 bus.epoch, StoreGuard())
+        self.choice = load_choice(cfg, self.store.earlier, fresh=fresh_baseline,
+                                  store=str(self.store.path))
         bus.subscribe(keys.SENSOR_ACCEL, self.samples)
         bus.subscribe(keys.CONTROL_STATE, self.states)
         bus.queryable(f"{keys.MONITOR_ALERT_HISTORY}/**", self.queries)
@@ -170,9 +176,11 @@ class MonitorNode:
         bus.declare_alive()
         self.pipeline = monitor_pipeline(cfg)
         self.state = self.pipeline.start(
-            self.choice, active_kinds=self.store.active_kinds(bus.rig),
-            active_excursions=self.store.active_excursions(bus.rig))
+            self.choice, active_kinds=self.store.earlier.active_kinds,
+            active_excursions=self.store.earlier.active_excursions)
+        bus.add_counters(self.store.counters)
         log.info("baseline: %s", self.choice.describe())
+        self._store_health()  # what opening the store found
 
     @property
     def judge(self) -> ib.ExcursionJudge | None:
@@ -216,9 +224,9 @@ class MonitorNode:
         for note in out.notes:
             log.log(LOG_LEVELS[note.level], "%s", note.text)
         if out.indicator_baseline is not None:
-            self.store.save_indicator_baseline(rig, out.indicator_baseline)
+            self.store.add(IndicatorBaselineRecord(rig, out.indicator_baseline))
         if out.tooth_baseline is not None:
-            self.store.save_baseline(rig, out.tooth_baseline)
+            self.store.add(ToothBaselineRecord(rig, out.tooth_baseline))
         if out.baseline_file is not None:
             write_baseline_file(out.baseline_file)
         for decision in out.alerts:
@@ -228,6 +236,7 @@ class MonitorNode:
         for f in out.frames:
             self.tfd_pub.send(TfdFrame, rev=f.rev, kernel=f.kernel, signal=f.signal,
                               order_max=f.order_max, image=f.image)
+        self._store_health()
 
     def _alert(self, d: AlertDecision) -> None:
         pub = self.alert_pub
@@ -237,10 +246,15 @@ class MonitorNode:
             message=d.message, evidence=dict(d.evidence), cleared=d.cleared,
             angle_deg=None if d.location is None else d.location.angle_deg,
             angle_span_deg=None if d.location is None else d.location.span_deg, tooth=d.tooth)
-        if not self.store.add(alert):
-            return  # already stored (and published) before a restart
-        pub.put(alert)
+        pub.put(alert)  # first: a failing store costs no live alert
         log.warning("alert %s %s rev %d: %s", alert.severity, d.kind, d.rev, d.message)
+        self.store.add(alert)
+
+    def _store_health(self) -> None:
+        """Say every change of the store's health (``store_failed``, raised or cleared)."""
+        while reports := self.store.take_reports():
+            for report in reports:
+                self._alert(store_failed(report, self.state.last_rev))
 
     # -- history queries -------------------------------------------------------------------
     def answer_queries(self) -> None:
@@ -252,7 +266,7 @@ class MonitorNode:
                     if severity not in SEVERITY_RANK:
                         raise ValueError(f"severity={severity!r}: one of {list(SEVERITY_RANK)}")
                     alerts = self.store.query(
-                        self.bus.rig, from_rev=_int_param(params.get("from_rev")),
+                        from_rev=_int_param(params.get("from_rev")),
                         to_rev=_int_param(params.get("to_rev")), min_severity=severity)
                 except ValueError as exc:
                     query.reply_err(str(exc).encode())
@@ -265,6 +279,8 @@ class MonitorNode:
             self.answer_queries()
             self.on_states()
             self.on_block(self.samples.next_revolutions(timeout=0))  # one block
+            self.store.flush()  # retried with back-off while the store fails
+            self._store_health()
             if not self.samples.peek():
                 self.bus.wait(stop, WAIT_S)
         log.info("monitor stopped: %d alerts published, %d rejected %s, %d control "
