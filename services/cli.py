@@ -534,7 +534,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import setproctitle
 
     args = build_parser().parse_args(argv)
-    setproctitle.setproctitle(process_title(args))
+    if argv is None:  # the process's own command line (not a call from Python): say what runs
+        setproctitle.setproctitle(process_title(args))
     handler: Handler = args.handler
     try:
         check_options(args)

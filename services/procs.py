@@ -21,12 +21,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from pathlib import Path
 from typing import IO, Any
 
 from meshguard.common.transport import viewer
 
-ROOT = Path(__file__).resolve().parent.parent
 STOP_TIMEOUT_S = 10.0
 _PR_SET_PDEATHSIG = 1
 

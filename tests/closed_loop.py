@@ -5,7 +5,6 @@ Everything the services publish on the rig is recorded by a subscriber in the te
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from meshguard.common.wire.messages import (
     ControllerState,
     SampleBlock,
 )
-from tests.conftest import Spawn
+from tests.conftest import Spawn, until
 
 
 def toml(sections: dict[str, dict[str, Any]]) -> str:
@@ -99,11 +98,8 @@ def start_loop(spawn: Spawn, router: str, tmp_path: Path, *, revs: int,
 
 def wait_for(predicate: Any, timeout: float, recorder: Recorder) -> Record:
     """Poll the recorder until ``predicate(record)`` holds; fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    def met() -> Record | None:
         record = recorder.collect()
-        if predicate(record):
-            return record
-        time.sleep(0.05)
-    raise AssertionError(f"condition not met within {timeout} s; last controller rev "
-                         f"{max(recorder.record.controller, default=None)}")
+        return record if predicate(record) else None
+    return until(met, timeout, lambda: f"the condition (last controller rev "
+                 f"{max(recorder.record.controller, default=None)})", interval_s=0.05)

@@ -3,17 +3,21 @@ policy, user/password authentication), client sessions as each identity, and Mes
 processes started the way a user starts them (:mod:`meshguard.services.procs`).
 
 One credential set serves the whole test session; every process a test starts finds it
-through ``$MESHGUARD_CREDENTIALS`` (a ``meshguard up`` in a test replaces it with a fresh one:
-it was made by :func:`credentials.init_for_run`)."""
+through ``$MESHGUARD_CREDENTIALS`` (a test that runs ``meshguard up`` takes
+:func:`own_deployment`, a state directory of its own).
+
+Helpers every test file uses: :func:`until` (the one poll with a deadline), :data:`GFD` and
+:data:`needs_gfd` (the real gearbox recordings beside the checkout)."""
 
 from __future__ import annotations
 
 import os
 import subprocess
+import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from pathlib import Path
-from typing import IO
+from typing import IO, TypeVar
 
 import pytest
 import zenoh
@@ -21,10 +25,36 @@ import zenoh
 from meshguard.common.transport import credentials
 from meshguard.common.transport.bus import Bus, MemoryNetwork, ZenohBus
 from meshguard.services import procs
-from meshguard.services.procs import ROOT, free_port
+from meshguard.services.procs import free_port
 from meshguard.services.router import DEFAULT_POLICY
 
-__all__ = ["ROOT", "SessionAs", "Spawn", "free_port", "gone", "up_config", "wait_alive"]
+ROOT = Path(__file__).resolve().parent.parent
+"""The checkout this test run is in."""
+GFD = ROOT.parent / "shared" / "data" / "gfd"
+"""The real gearbox recordings (0 % and 90 % load, healthy and broken tooth), beside the
+checkout in ``../shared`` (as CI lays it)."""
+needs_gfd = pytest.mark.skipif(not GFD.is_dir(), reason=f"the real gearbox recordings are not "
+                               f"at {GFD} (../shared/data/gfd beside the checkout)")
+T = TypeVar("T")
+
+
+def until(fn: Callable[[], T], timeout_s: float = 10.0, what: str | Callable[[], str] = "the "
+          "condition", *, interval_s: float = 0.02) -> T:
+    """Call ``fn`` until it returns a true value, and return that value; AssertionError naming
+    ``what`` (a text, or a function making one at the failure) after ``timeout_s``. The
+    interval is a poll period, not a synchronisation: the condition decides."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = fn()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            said = what() if callable(what) else what
+            raise AssertionError(f"{said}: not within {timeout_s:g} s (last: {value!r})")
+        time.sleep(interval_s)
+
+__all__ = ["GFD", "ROOT", "SessionAs", "Spawn", "free_port", "gone", "needs_gfd", "until",
+           "up_config", "wait_alive"]
 
 SessionAs = Callable[[str], zenoh.Session]
 

@@ -5,18 +5,15 @@ from __future__ import annotations
 import gzip
 from pathlib import Path
 
-import pytest
-
 from meshguard.common.monitoring.indicator_baseline import Baseline, learn_baseline
 from meshguard.common.sources.sensor_node import Tracking, open_replay
-from tests.conftest import ROOT
+from tests.conftest import GFD, needs_gfd
 from tests.test_export import meshguard
 
-GFD = ROOT.parent / "shared" / "data" / "gfd"
 GFD_OPTIONS = ("--fs-hz", "12800", "--mesh-order", "32", "--shaft-rpm", "1785")
 
 
-@pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not at {GFD}")
+@needs_gfd
 def test_learns_the_real_healthy_gearbox(tmp_path: Path) -> None:
     out = tmp_path / "healthy.json"
     source = f"csv:{GFD / 'h30hz0.csv.gz'}"

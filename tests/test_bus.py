@@ -9,8 +9,7 @@ from __future__ import annotations
 import io
 import json
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,19 +40,9 @@ from meshguard.common.wire.messages import (
 from meshguard.services import alerts
 from meshguard.services.allocator.service import AllocatorNode
 from meshguard.services.monitor.service import MonitorNode
-from tests.conftest import BusFactory
+from tests.conftest import BusFactory, until
 
 TIMEOUT_S = 10.0
-
-
-def until(predicate: Callable[[], bool], timeout: float = TIMEOUT_S) -> None:
-    """Wait for ``predicate`` with a deadline (a real router needs a moment to route a new
-    declaration; the memory bus is there at once)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout} s")
-        time.sleep(0.01)
 
 
 def connected(publisher_bus: Bus, subscriber: Bus) -> None:

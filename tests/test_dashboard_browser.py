@@ -28,9 +28,9 @@ from meshguard.common.transport.bus import Inbox, ZenohBus
 from meshguard.common.transport.viewer import ZenohViewerBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, ControllerState, decode, decode_any
-from tests.conftest import Spawn, free_port, wait_alive
+from tests.conftest import Spawn, free_port, until, wait_alive
 from tests.test_monitor_process import start
-from tests.test_viewer_bus import HISTORY, Answerer, stored, until
+from tests.test_viewer_bus import HISTORY, Answerer, stored
 
 CHROMIUM, DRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
 ONSET = 60  # revolutions: 6 s at 10 × real time, the page is open by then
@@ -109,13 +109,8 @@ def browser() -> Iterator[Any]:
 
 
 def wait_for(what: str, fn: Callable[[], Any], timeout: float, interval: float = 0.1) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        result = fn()
-        if result:
-            return result
-        time.sleep(interval)
-    raise AssertionError(f"{what}: not within {timeout} s (last: {fn()!r})")
+    """:func:`tests.conftest.until`, read as "wait for WHAT", polling the page less often."""
+    return until(fn, timeout, what, interval_s=interval)
 
 
 def wait_port(port: int, timeout: float = 60.0) -> None:

@@ -25,7 +25,7 @@ from meshguard.common.transport.credentials import client_config_for
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import ActuatorDrive, Alert, ControlCommand, SampleBlock, decode
 from meshguard.services import procs
-from tests.conftest import ROOT, free_port, gone, up_config
+from tests.conftest import ROOT, free_port, gone, until, up_config
 
 T = TypeVar("T")
 RIG = "rig1"
@@ -37,18 +37,6 @@ STARTUP_S = 30.0  # a service's own start-up (the monitor imports scipy.signal: 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run(procs.meshguard_argv(*args), cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
-
-
-def until(fn: Callable[[], T | None], timeout_s: float, what: str) -> T:
-    """Poll ``fn`` until it returns something other than None/False; fail after the deadline."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = fn()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout_s:g} s")
-        time.sleep(0.02)  # a poll interval, not synchronisation: the condition decides
 
 
 class Up:

@@ -17,12 +17,11 @@ import pytest
 from meshguard.common.dsp.order_tracking import order_track
 from meshguard.common.monitoring import indicator_baseline as ib
 from meshguard.common.sources.recordings import read_recording
-from tests.conftest import ROOT
+from tests.conftest import GFD, needs_gfd
 
 SPR = 256
 TEETH = 16
 K = 10
-GFD = ROOT.parent / "shared" / "data" / "gfd"
 GFD_HALF_S = 88832 / 12800 / 2
 
 
@@ -215,7 +214,7 @@ def gfd_check() -> tuple[ib.Baseline, tuple[str, ...], dict[str, tuple[list[ib.E
     return baseline, channels, runs
 
 
-@pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not at {GFD}")
+@needs_gfd
 def test_real_gearbox_baseline_separates_broken_tooth() -> None:
     baseline, _, runs = gfd_check()
     assert baseline.learned_revs > 90

@@ -19,7 +19,7 @@ from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, Metrics, SampleBlock, SensorInfo, decode
 from meshguard.services.monitor import service
 from meshguard.services.monitor.service import MonitorNode
-from meshguard.services.procs import ROOT
+from tests.conftest import ROOT
 
 SPR = 512
 TEETH = 16

@@ -24,15 +24,14 @@ import zenoh
 
 from meshguard.common.wire.messages import Alert, Metrics
 from tests.closed_loop import toml
-from tests.conftest import ROOT, Spawn, wait_alive
+from tests.conftest import GFD, ROOT, Spawn, needs_gfd, wait_alive
 from tests.test_monitor_process import MonitorRecord
 
-GFD = ROOT.parent / "shared" / "data" / "gfd"
 HALF_S = 88832 / 12800 / 2  # each file holds 88 832 samples at 12.8 kHz
 OPTIONS = ("--fs-hz", "12800", "--mesh-order", "32", "--shaft-rpm", "1785")
 CONFIG = {"gear": {"teeth": 32, "speed_rpm": 1785.0}}
 
-pytestmark = pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not at {GFD}")
+pytestmark = needs_gfd
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,11 @@ from nptdms import ChannelObject, TdmsWriter
 
 from meshguard.common.dsp import order_tracking as ot
 from meshguard.common.sources.recordings import read_recording
-from tests.conftest import ROOT
+from tests.conftest import GFD, needs_gfd
 
 FS = 6400.0
 SPR = 512
 TEETH = 16
-GFD = ROOT.parent / "shared" / "data" / "gfd"
 
 
 def gear_signal(theta_rev: np.ndarray, *, teeth: int, seed: int = 0) -> np.ndarray:
@@ -240,7 +239,7 @@ def test_nan_samples_rejected() -> None:
         ot.order_track(x, fs_hz=FS, samples_per_rev=SPR, mode="none", nominal_speed_rpm=600)
 
 
-@pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not at {GFD}")
+@needs_gfd
 @pytest.mark.parametrize("name", ["h30hz0", "b30hz0"])
 def test_real_gearbox_mesh_line_at_order_32(name: str) -> None:
     rec = read_recording(f"csv:{GFD / f'{name}.csv.gz'}", fs_hz=12800)

@@ -17,20 +17,12 @@ from meshguard.common.transport.bus import Inbox
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import SampleBlock, decode
 from meshguard.common.wire.run_file import GAPS_CHANNEL, SUMMARY_METADATA, RunFileError, read_run
-from tests.conftest import SessionAs, Spawn, wait_alive
+from tests.conftest import SessionAs, Spawn, until, wait_alive
 
 
 def _stop(proc: object) -> None:
     proc.send_signal(signal.SIGTERM)  # type: ignore[attr-defined]
     assert proc.wait(timeout=20) == 0  # type: ignore[attr-defined]
-
-
-def wait_for(condition: object, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():  # type: ignore[operator]
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def record_plant(spawn: Spawn, client: zenoh.Session, router: str, out: Path, revs: int
@@ -48,7 +40,7 @@ def record_plant(spawn: Spawn, client: zenoh.Session, router: str, out: Path, re
         payloads.extend(item.payload for item in seen.drain())
         return bool(payloads) and decode(payloads[-1], SampleBlock).first_index + 64 == \
             revs * 512
-    wait_for(last_seen, 20, "the plant's last block")
+    until(last_seen, 20, "the plant's last block")
     _stop(rec)
     return payloads
 
@@ -96,7 +88,7 @@ def test_record_writes_gaps_down(router: str, client: zenoh.Session, session_as:
         sensor.put(key, SampleBlock(rig="rig1", seq=seq, first_index=first, fs_hz=5120.0,
                             samples_per_rev=512, angle_rad=0.0, samples=samples).encode())
     log = tmp_path / "proc0.log"  # the recorder's stderr: it logs every gap it writes
-    wait_for(lambda: "expected 256, got 320" in log.read_text(), 20, "the last gap")
+    until(lambda: "expected 256, got 320" in log.read_text(), 20, "the last gap")
     _stop(rec)
     messages = list(read_run(out))
     gaps = [json.loads(m.data) for m in messages if m.key == GAPS_CHANNEL]

@@ -12,10 +12,9 @@ import soundfile
 from nptdms import ChannelObject, TdmsWriter
 
 from meshguard.common.sources import recordings as rec
-from tests.conftest import ROOT
+from tests.conftest import GFD, needs_gfd
 
 FS = 8000.0
-GFD = ROOT.parent / "shared" / "data" / "gfd"
 
 
 @pytest.fixture
@@ -81,7 +80,7 @@ def test_tdms_round_trip(tmp_path: Path, signal: np.ndarray) -> None:
     assert r.fs_hz == pytest.approx(FS)
 
 
-@pytest.mark.skipif(not GFD.is_dir(), reason=f"real recordings not at {GFD}")
+@needs_gfd
 def test_gfd_recording() -> None:
     r = rec.read_recording(f"csv:{GFD / 'h30hz0.csv.gz'}", fs_hz=12800, channels=["a1", "a3"])
     assert r.samples.shape == (2, 88832) and r.channels == ("a1", "a3")

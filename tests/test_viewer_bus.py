@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,19 +34,10 @@ from meshguard.common.wire.messages import Alert, Health, Metrics, decode
 from meshguard.services.notify import Notifier
 from meshguard.services.rig_feed import RigFeed
 from meshguard.services.rig_view import RigView
+from tests.conftest import until
 
 TIMEOUT_S = 10.0
 HISTORY = f"{keys.MONITOR_ALERT_HISTORY}/**"
-
-
-def until(predicate: Callable[[], object], timeout: float = TIMEOUT_S) -> None:
-    """Wait for ``predicate`` with a deadline (a real router needs a moment to route a new
-    declaration; the memory network has it at once)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout} s")
-        time.sleep(0.01)
 
 
 @dataclass
