@@ -353,9 +353,9 @@ def _with_stop(fn: Callable[[Any], int]) -> int:
 
 
 def run_plant(args: argparse.Namespace) -> int:
-    from meshguard.services.plant.service import PlantOptions
     from meshguard.services.plant.service import run as run_service
     from meshguard.services.runtime import serve, setup_logging
+    from meshguard.services.sensor_wiring import NodeOptions
 
     cfg = load_config(args)
     if args.revs is not None and args.revs < 1:
@@ -363,7 +363,7 @@ def run_plant(args: argparse.Namespace) -> int:
     if args.speed < 0:
         raise ConfigError(f"--speed {args.speed}: must be ≥ 0 (0 = unpaced)")
     setup_logging("plant")
-    opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
+    opts = NodeOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
     creds = credentials_cmd.directory(args)
     return serve("plant", cfg.bus.router_endpoint, creds,
                  lambda stop: run_service(cfg, opts, stop, creds))
@@ -371,10 +371,10 @@ def run_plant(args: argparse.Namespace) -> int:
 
 def run_daq(args: argparse.Namespace) -> int:
     from meshguard.common.sources.live_daq import is_live_source
-    from meshguard.services.daq.service import check_rows
     from meshguard.services.daq.service import run as run_service
     from meshguard.services.daq_options import live_from_args, replay_from_args
     from meshguard.services.runtime import serve, setup_logging
+    from meshguard.services.sensor_wiring import check_rows
 
     cfg = load_config(args)
     live = is_live_source(args.source)

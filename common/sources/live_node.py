@@ -8,11 +8,12 @@ the output watchdog on that clock, writes as many output samples (the drive play
 when the watchdog has expired) and feeds the scaled samples to the streaming order tracker
 (:mod:`meshguard.common.dsp.order_stream`); the angle-domain revolutions it completes are handed
 out in
-blocks of ``block_samples``. A drive passed to :meth:`LiveNode.step` is converted to volts
-with the limits (:class:`meshguard.common.sources.live_daq.DriveScaling`), queued on the player at
-the last
+blocks of ``block_samples``. A drive offered (:meth:`LiveNode.offer`, or passed to
+:meth:`LiveNode.step`) is converted to volts with the limits
+(:class:`meshguard.common.sources.live_daq.DriveScaling`), queued on the player at the last
 measured speed, and kicks the driver's hardware watchdog (if it has one); a node whose
-driver has no outputs counts the drive as ignored.
+driver has no outputs counts the drive as ignored. The revolution a drive is addressed to
+is not honoured: the outputs are not locked to the shaft's angle.
 
 The published sample index starts at 0 with the first revolution the tracker completes,
 the angle of a block is ``2π first_index / samples_per_rev``, as for a replay.
@@ -142,9 +143,25 @@ class LiveNode:
     def drive_outcome(self) -> DriveOutcome:
         return "applied" if self._driver.outputs else "ignored"
 
+    def offer(self, rev: int, forces: FloatArray) -> None:
+        """Played from the end of the output revolution playing (the outputs are not locked
+        to the shaft's angle, so ``rev`` is not honoured); counted as ignored without
+        outputs."""
+        if not self._driver.outputs:
+            self._ignored += 1
+            return
+        volts, clipped = self._scaling.volts(forces)
+        revolution = drive_samples(volts, period_s=60.0 / self._speed_rpm,
+                                   fs_hz=self._driver.fs_hz)
+        self._play = self._player.queue(self._play, revolution)
+        self._wd = self._watchdog.on_drive(self._wd, self._clock_s)
+        self._driver.kick()
+        self._applied += 1
+        self._clipped += clipped
+
     def step(self, drive: FloatArray | None = None) -> NodeBlock:
         if drive is not None:
-            self._take(drive)
+            self.offer(self._next // self._tracker.samples_per_rev, drive)
         while self._pending.shape[1] < self._block:
             self._acquire()
         spr = self._tracker.samples_per_rev
@@ -175,19 +192,6 @@ class LiveNode:
         return self._clipped
 
     # -- internals ----------------------------------------------------------------------
-    def _take(self, drive: FloatArray) -> None:
-        if not self._driver.outputs:
-            self._ignored += 1
-            return
-        volts, clipped = self._scaling.volts(drive)
-        revolution = drive_samples(volts, period_s=60.0 / self._speed_rpm,
-                                   fs_hz=self._driver.fs_hz)
-        self._play = self._player.queue(self._play, revolution)
-        self._wd = self._watchdog.on_drive(self._wd, self._clock_s)
-        self._driver.kick()
-        self._applied += 1
-        self._clipped += clipped
-
     def _acquire(self) -> None:
         raw = self._driver.read(self._read)
         if raw.shape != (len(self._driver.channels), self._read):

@@ -1,25 +1,28 @@
 """The sensor-node interface, bus-free: blocks of angle-domain samples, what the node says
-about itself, and what it does with a drive. Two implementations side by side:
+about itself, and what it does with a drive. Three implementations side by side:
 
-* :class:`PlantNode` -- the simulated gear (:class:`meshguard.common.model.gear_plant.GearPlant`):
-three
-  tangential accelerometers on the gear, applies the actuator drive it is given;
-* :class:`ReplayNode` -- a recording (:mod:`meshguard.common.sources.recordings`) brought to the
-angle domain
-  (:mod:`meshguard.common.dsp.order_tracking`) and handed out block by block; it has no actuators,
-  so it
-  counts the drives it receives and applies none;
-* :class:`meshguard.common.sources.live_node.LiveNode` -- a live DAQ device (nidaqmx, sounddevice)
-tracked
-  block by block (:mod:`meshguard.common.dsp.order_stream`), its outputs driven.
+* :class:`PlantNode` -- the simulated gear (:class:`meshguard.common.model.gear_plant.GearPlant`)
+  with the accelerometers ``plant.sensors`` names and three actuators; it applies each drive
+  from the first sample of the revolution it is addressed to
+  (:mod:`meshguard.common.control.drive_schedule`). The plant service (``meshguard run
+  plant``) runs it;
+* :class:`ReplayNode` -- a recording (:mod:`meshguard.common.sources.recordings`) brought to
+  the angle domain (:mod:`meshguard.common.dsp.order_tracking`) and handed out block by block;
+  it has no actuators, so it counts the drives it receives and applies none;
+* :class:`meshguard.common.sources.live_node.LiveNode` -- a live DAQ device (nidaqmx,
+  sounddevice) tracked block by block (:mod:`meshguard.common.dsp.order_stream`), its outputs
+  driven.
 
-A node is a mutable source, like a file handle: ``node.step(drive)`` returns the next
-:class:`NodeBlock` (``None`` at the end of a replay), ``node.info()`` a :class:`NodeInfo`
+A node is a mutable source, like a file handle: ``node.offer(rev, forces)`` hands it a valid
+drive addressed to revolution ``rev`` of its clock, ``node.step()`` returns the next
+:class:`NodeBlock` (``None`` at the end of a replay; ``node.step(forces)`` is short for a drive
+addressed to the revolution of that block first), ``node.info()`` a :class:`NodeInfo`
 snapshot (what a ``sensor/info`` query answers). Every block is in the angle domain: sample
 ``j`` of a block has the global index ``first_index + j`` and the shaft angle
 ``angle_rad + 2π j / samples_per_rev``; ``samples_per_rev`` is a multiple of
-``block_samples``, so a block never straddles a revolution. The service wires a node to the
-bus (messages, pacing, drive reception); nothing here knows about zenoh.
+``block_samples``, so a block never straddles a revolution. One wiring
+(``services/sensor_wiring.py``) puts every node on the bus (messages, pacing, drive
+reception); nothing here knows about zenoh.
 
 A replay tracks the whole recording once (order tracking processes whole signals) and then
 streams the result; with ``loop`` it starts over at its first revolution, the index and the
@@ -38,9 +41,11 @@ import numpy as np
 
 from meshguard.common.arrays import FloatArray
 from meshguard.common.config import Config
+from meshguard.common.control.drive_schedule import DriveSchedule
 from meshguard.common.dsp.order_tracking import AngleDomain, Mode, order_track
 from meshguard.common.sources.plant_config import gear_plant
 from meshguard.common.sources.recordings import Recording, read_recording
+from meshguard.common.wire.messages import tangential_channels
 
 __all__ = [
     "ChannelInfo",
@@ -90,7 +95,8 @@ class NodeBlock:
     first_index : int
         Global index of the first sample (from 0, contiguous from block to block).
     angle_rad : float
-        Shaft angle of the first sample, rad (``2π first_index / samples_per_rev``).
+        Shaft angle of the first sample, rad (``2π first_index / samples_per_rev``, plus the
+        simulated gear's θ0 ``gear.initial_angle_deg``).
     samples : ndarray, shape (C, B)
     speed_rpm : float
         Measured shaft speed of the revolution the block belongs to, rpm.
@@ -121,6 +127,7 @@ class NodeInfo:
     next_index: int
     drives_applied: int
     drives_ignored: int
+    late_drives: int = 0  # drives addressed to a revolution already begun (applied from the next)
 
 
 class SensorNode(Protocol):
@@ -130,9 +137,17 @@ class SensorNode(Protocol):
         """A snapshot of the node's description and counters."""
         ...
 
+    def offer(self, rev: int, forces: FloatArray) -> int | None:
+        """A valid drive: the actuator forces (3, samples_per_rev), N, addressed to revolution
+        ``rev`` of the node's clock (revolution ``first_index // samples_per_rev`` of its
+        blocks). Returns the revolution it applies from (``rev``, or the first revolution not
+        yet begun when ``rev`` has begun: late), None when the node does not schedule it
+        (a replay ignores it; a live node plays it next)."""
+        ...
+
     def step(self, drive: FloatArray | None = None) -> NodeBlock | None:
-        """The next block, ``drive`` being the actuator forces (3, samples_per_rev), N, of
-        the revolution it belongs to (None: none received); None when the source ended."""
+        """The next block; None when the source ended. ``drive``: forces offered first,
+        addressed to the revolution of this block."""
         ...
 
     def drive_outcome(self) -> DriveOutcome:
@@ -148,22 +163,29 @@ class SensorNode(Protocol):
 # The simulated gear
 # --------------------------------------------------------------------------------------
 class PlantNode:
-    """:class:`meshguard.common.model.gear_plant.GearPlant` behind the sensor-node interface."""
+    """:class:`meshguard.common.model.gear_plant.GearPlant` behind the sensor-node interface:
+    the rows of the accelerometers ``plant.sensors`` names (``accel0`` … at 0°, 240°, 120°,
+    the report's three), each drive applied over whole revolutions from the one it is
+    addressed to (:class:`meshguard.common.control.drive_schedule.DriveSchedule`)."""
 
     def __init__(self, cfg: Config) -> None:
         self._plant = gear_plant(cfg)
-        self._cfg = cfg
-        self._applied = 0
         self._speed_rpm = cfg.gear.speed_rpm
-        spacing = 360.0 / 3
-        self._channels = tuple(ChannelInfo(f"s{i}", "gear_tangential", -spacing * i % 360,
-                                           "m/s^2") for i in range(3))
+        self._rows = list(cfg.plant.sensors)
+        self._schedule = DriveSchedule(self._plant.samples_per_rev)
+        wire = tangential_channels(rows=self._rows)
+        self._channels = tuple(
+            ChannelInfo(name, mounting, float(angle), unit, float(sensitivity))
+            for name, mounting, angle, unit, sensitivity in zip(
+                wire["channel_names"], wire["channel_mountings"], wire["channel_angles_deg"],
+                wire["channel_units"], wire["channel_sensitivities"], strict=True))
 
     def info(self) -> NodeInfo:
         return NodeInfo(source="plant", samples_per_rev=self._plant.samples_per_rev,
                         block_samples=self._plant.block_samples, channels=self._channels,
                         speed_rpm=self._speed_rpm, next_index=self._plant.next_index,
-                        drives_applied=self._applied, drives_ignored=0)
+                        drives_applied=self._schedule.received, drives_ignored=0,
+                        late_drives=self._schedule.late)
 
     def drive_outcome(self) -> DriveOutcome:
         return "applied"
@@ -171,15 +193,20 @@ class PlantNode:
     def close(self) -> None:
         """Nothing to release."""
 
-    def step(self, drive: FloatArray | None = None) -> NodeBlock:
+    def offer(self, rev: int, forces: FloatArray) -> int:
         spr = self._plant.samples_per_rev
-        out = self._plant.step(drive)
+        next_boundary = -(-self._plant.next_index // spr)  # the first revolution not begun
+        return next_boundary if self._schedule.offer(rev, forces, next_boundary) else rev
+
+    def step(self, drive: FloatArray | None = None) -> NodeBlock:
         if drive is not None:
-            self._applied += 1
-        return NodeBlock(first_index=out.start_index,
-                         angle_rad=2 * math.pi * out.start_index / spr,
-                         samples=out.sensors, speed_rpm=self._speed_rpm,
-                         time_s=out.start_index / self._cfg.gear.fs_hz)
+            self.offer(self._plant.rev, drive)
+        if self._plant.next_index % self._plant.samples_per_rev == 0:
+            self._schedule.start_revolution(self._plant.rev)
+        out = self._plant.step(self._schedule.current)
+        return NodeBlock(first_index=out.start_index, angle_rad=float(out.theta[0]),
+                         samples=out.sensors[self._rows], speed_rpm=self._speed_rpm,
+                         time_s=out.start_index / self._plant.fs_hz)
 
 
 # --------------------------------------------------------------------------------------
@@ -232,6 +259,10 @@ class ReplayNode:
     def close(self) -> None:
         """Nothing to release (the recording is in memory)."""
 
+    def offer(self, rev: int, forces: FloatArray) -> None:
+        """Counted and ignored: a recording has no actuators."""
+        self._ignored += 1
+
     @property
     def domain(self) -> AngleDomain:
         """The whole angle-domain recording (for ``baseline learn``: ``learn_baseline(
@@ -245,7 +276,7 @@ class ReplayNode:
 
     def step(self, drive: FloatArray | None = None) -> NodeBlock | None:
         if drive is not None:
-            self._ignored += 1
+            self.offer(self._next // self._domain.samples_per_rev, drive)
         total = self._domain.samples.shape[1]
         loop = self._next // total
         if loop and not self._loop:
