@@ -117,7 +117,9 @@ class PlantConfig:
 class AllocatorConfig:
     max_force_n: float = _num(1000.0, 0.0, 1e7, "per-actuator force limit")
     max_slew_n_per_s: float = _num(1e7, 0.0, 1e12, "per-actuator slew-rate limit")
-    watchdog_revs: int = _num(3, 1, 10000, "revolutions without a valid command before ramp")
+    watchdog_revs: int = _num(3, 1, 10000, "sensor revolutions without a valid command before "
+                              "the allocator ramps the drive to zero; without a valid drive "
+                              "for one more, the sensor node ramps it by itself")
 
 
 @dataclass(frozen=True)

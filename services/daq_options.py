@@ -144,6 +144,7 @@ def live_from_args(args: argparse.Namespace, cfg: Config, *,
         parse_live_source,
     )
     from meshguard.common.sources.live_node import LiveNode
+    from meshguard.common.sources.sensor_node import node_watchdog
 
     spec = parse_live_source(args.source)
     for flag, value in (("--loop", getattr(args, "loop", False)), ("--start-s", args.start_s),
@@ -188,7 +189,8 @@ def live_from_args(args: argparse.Namespace, cfg: Config, *,
                         scaling=DriveScaling(cfg.daq.drive_n_per_v, cfg.allocator.max_force_n,
                                              max_volts),
                         watchdog=DriveWatchdog(cfg.daq.drive_watchdog_s),
-                        read_samples=max(1, round(cfg.daq.read_s * driver.fs_hz)))
+                        read_samples=max(1, round(cfg.daq.read_s * driver.fs_hz)),
+                        revolution_watchdog=node_watchdog(cfg))
     except BaseException:
         driver.close()
         raise

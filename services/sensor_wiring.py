@@ -14,6 +14,11 @@ backlog out. ``lockstep`` waits (bounded) at each revolution boundary for a driv
 to that revolution, so closed-loop runs are fast and deterministic; ``revs`` stops after that
 many revolutions. The run ends at the end of the source (a replay without ``--loop``), at
 ``revs``, or on ``stop``; the node is closed on the way out (a live node's outputs to zero).
+
+Health counters beside the bus's: ``drives`` (valid ones received), ``late_drives``,
+``lockstep_timeouts``, ``stalls`` and ``watchdog_ramps`` (times the node's own watchdog,
+:class:`~meshguard.common.control.drive_schedule.NodeWatchdog`, ramped its drive to zero
+because no valid drive came for its revolutions; each is logged once).
 """
 
 from __future__ import annotations
@@ -93,6 +98,7 @@ class SensorWiring:
         self.info_seq = 0
         self.drives_received = 0
         self.newest_drive_rev: int | None = None  # latest revolution a drive applies from
+        self.watchdog_ramps = info.watchdog_ramps
         self.lockstep_timeouts = 0
         bus.subscribe(keys.ACTUATOR_DRIVE, self.drives)
         bus.queryable(keys.SENSOR_INFO, self.queries)
@@ -103,7 +109,8 @@ class SensorWiring:
         """The sensor node's own health counters (read on the health thread)."""
         info = self.node.info()
         return {"drives": self.drives_received, "late_drives": info.late_drives,
-                "lockstep_timeouts": self.lockstep_timeouts, "stalls": self.pacer.stalls}
+                "lockstep_timeouts": self.lockstep_timeouts, "stalls": self.pacer.stalls,
+                "watchdog_ramps": info.watchdog_ramps}
 
     def _answer_queries(self) -> None:
         g, info = self.cfg.gear, self.node.info()
@@ -173,6 +180,15 @@ class SensorWiring:
                 return
             self.bus.wait(stop, left)
 
+    def _note_watchdog(self, rev: int) -> None:
+        """Log each ramp of the node's own watchdog (once, when revolution ``rev`` began)."""
+        ramps = self.node.info().watchdog_ramps
+        if ramps > self.watchdog_ramps:
+            self.log.warning("watchdog: no valid drive came for the revolutions before rev "
+                             "%d; the node ramps its drive to zero by itself (%d so far)",
+                             rev, ramps)
+            self.watchdog_ramps = ramps
+
     def run(self, stop: threading.Event) -> None:
         source_s = 0.0
         revs = self.opts.revs
@@ -188,6 +204,8 @@ class SensorWiring:
             block = self.node.step()
             if block is None:
                 break
+            if block.first_index % self.spr == 0:
+                self._note_watchdog(block.first_index // self.spr)
             width = block.samples.shape[1]
             self.accel.send(SampleBlock, first_index=block.first_index,
                             fs_hz=block.speed_rpm / 60.0 * self.spr, samples_per_rev=self.spr,
@@ -204,10 +222,11 @@ class SensorWiring:
         self._answer_queries()
         info = self.node.info()
         self.log.info("%s stopped at sample %d (rev %d): %d blocks, %d drives received and %s, "
-                      "%d late, %d rejected, %d lockstep timeouts, %d stalls", self.service,
-                      info.next_index, info.next_index // self.spr, self.accel.seq,
-                      self.drives_received, self.node.drive_outcome(), info.late_drives,
-                      self.drives.rejects.total, self.lockstep_timeouts, self.pacer.stalls)
+                      "%d late, %d rejected, %d lockstep timeouts, %d stalls, %d watchdog ramps",
+                      self.service, info.next_index, info.next_index // self.spr,
+                      self.accel.seq, self.drives_received, self.node.drive_outcome(),
+                      info.late_drives, self.drives.rejects.total, self.lockstep_timeouts,
+                      self.pacer.stalls, info.watchdog_ramps)
 
 
 def serve_node(cfg: Config, node: SensorNode, service: Source, opts: NodeOptions,

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from meshguard.common.config import Config, override
+from meshguard.common.control.drive_schedule import NodeWatchdog
 from meshguard.common.dsp.order_stream import OrderStream
 from meshguard.common.dsp.order_tracking import AngleDomain
 from meshguard.common.sources.live_daq import (
@@ -34,6 +35,7 @@ from meshguard.common.sources.live_daq import (
     sound_channels,
 )
 from meshguard.common.sources.live_node import DeviceError, LiveNode
+from meshguard.common.sources.sensor_node import node_watchdog
 from meshguard.common.transport.bus import Inbox
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import ActuatorDrive
@@ -121,11 +123,16 @@ class FakeDriver:
 SCALING = DriveScaling(n_per_v=100.0, max_force_n=1000.0, max_volts=10.0)
 
 
-def live_node(driver: FakeDriver, *, timeout_s: float = 0.5) -> LiveNode:
+def live_node(driver: FakeDriver, *, timeout_s: float = 0.5,
+              watchdog_revs: int | None = None) -> LiveNode:
+    """The node on ``driver``: time watchdog ``timeout_s``, revolution watchdog
+    ``watchdog_revs`` (None: the default configuration's)."""
     tracker = OrderStream(fs_hz=FS, samples_per_rev=SPR, mode="mesh", nominal_speed_rpm=600.0,
                           mesh_order=TEETH)
+    hold = None if watchdog_revs is None else NodeWatchdog(watchdog_revs)
     return LiveNode(driver, tracker, source="nidaqmx:Fake1", block_samples=BLOCK, scale=None,
-                    scaling=SCALING, watchdog=DriveWatchdog(timeout_s), read_samples=READ)
+                    scaling=SCALING, watchdog=DriveWatchdog(timeout_s), read_samples=READ,
+                    revolution_watchdog=hold)
 
 
 # --------------------------------------------------------------------------------------
@@ -274,6 +281,42 @@ def test_drives_are_written_as_volts_and_the_watchdog_zeroes_them() -> None:
     assert driver.closed
 
 
+def test_without_drives_the_outputs_ramp_to_zero_on_the_nodes_revolutions() -> None:
+    """The revolution watchdog: one drive, addressed far ahead (as an allocator whose clock a
+    forged block latched would), and no other. The outputs play it until the node begins
+    revolution watchdog_revs + 1 past the one it came in, then that drive ramped to zero
+    once (at the speed measured then), then zeros -- the time watchdog (30 s) out of it; a
+    fresh drive resumes."""
+    driver = FakeDriver()
+    node = live_node(driver, timeout_s=30.0)
+    w = node_watchdog(Config()).watchdog_revs
+    forces = np.stack([np.full(SPR, 100.0), np.linspace(-500, 500, SPR), np.zeros(SPR)])
+    node.offer(10_000, forces)  # before revolution 0 began
+    volts = SCALING.volts(forces)[0]
+    queued_at: int | None = None
+    while node.info().next_index < (w + 3) * SPR:
+        before, position = node.info(), driver.position
+        node.step()
+        if queued_at is None and node.info().watchdog_ramps:
+            assert before.next_index == (w + 1) * SPR  # the step that began revolution w + 1
+            queued_at, speed = position, before.speed_rpm
+    assert queued_at is not None
+    out = driver.output()
+    rev = drive_samples(volts, period_s=0.1, fs_hz=FS)  # at the nominal 600 rpm
+    m = rev.shape[1]
+    ramp = drive_samples(volts * np.linspace(1.0, 0.0, SPR), period_s=60.0 / speed, fs_hz=FS)
+    start = -(-queued_at // m) * m  # the ramp follows the output revolution playing
+    np.testing.assert_array_equal(out[:, :start], np.tile(rev, (1, start // m)))
+    np.testing.assert_array_equal(out[:, start:start + ramp.shape[1]], ramp)
+    assert start + ramp.shape[1] < out.shape[1] and np.all(out[:, start + ramp.shape[1]:] == 0)
+    assert node.info().watchdog_ramps == 1 and node.watchdog.trips == 0
+    written = out.shape[1]
+    node.offer(0, 2 * forces)  # a fresh drive (late: counted for the next revolution)
+    while driver.output().shape[1] < written + 2 * rev.shape[1]:
+        node.step()
+    assert np.any(driver.output()[:, written + rev.shape[1]:] != 0.0)
+
+
 def test_a_driver_without_outputs_ignores_the_drives() -> None:
     driver = FakeDriver(outputs=0)
     node = live_node(driver)
@@ -326,7 +369,7 @@ def test_the_bridge_applies_bus_drives_to_the_live_node_and_closes_it(
     a drive from the allocator's identity in, as volts on the outputs, a clean stop."""
     cfg = override(Config(), rig="rig1", bus={"router_endpoint": router})
     driver = FakeDriver(duration_s=60.0, pace=4.0)
-    node = live_node(driver, timeout_s=30.0)
+    node = live_node(driver, timeout_s=30.0, watchdog_revs=10_000)  # both watchdogs out of it
     inbox = Inbox("test", maxsize=100000)
     client.declare_subscriber(keys.topic("rig1", keys.SENSOR_ACCEL), inbox.callback)
     stop, done = threading.Event(), []

@@ -1,7 +1,9 @@
-"""The plant as a real process on a real router: blocks are contiguous and equal the model."""
+"""The plant as a real process on a real router: blocks are contiguous and equal the model,
+under its drives and when they stop."""
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable
 
@@ -9,11 +11,19 @@ import numpy as np
 import zenoh
 
 from meshguard.common.config import Config, override
+from meshguard.common.sources.plant_config import gear_plant
 from meshguard.common.sources.plant_config import simulate_config as simulate
+from meshguard.common.sources.sensor_node import node_watchdog
 from meshguard.common.transport.bus import Inbox
 from meshguard.common.wire import keys
-from meshguard.common.wire.messages import ActuatorDrive, SampleBlock, SensorInfo, decode
-from tests.conftest import SessionAs, Spawn
+from meshguard.common.wire.messages import (
+    ActuatorDrive,
+    Health,
+    SampleBlock,
+    SensorInfo,
+    decode,
+)
+from tests.conftest import SessionAs, Spawn, wait_alive
 
 
 def sensor_info(client: zenoh.Session, rig: str, until: Callable[[SensorInfo], bool],
@@ -96,3 +106,53 @@ def test_plant_counts_late_drives_and_rejects_malformed_ones(router: str, client
     assert info is not None
     # drives from one publisher arrive in order, so the on-time and the malformed one came first
     assert (info.late_drives, info.rejected) == (3, 1)
+
+
+def test_when_the_drives_stop_the_plant_ramps_its_drive_to_zero_by_itself(
+        router: str, client: zenoh.Session, session_as: SessionAs, spawn: Spawn) -> None:
+    """The drives stop, the last one addressed far ahead (as from an allocator whose clock a
+    forged block latched there): the plant holds the last drive it applied for its
+    watchdog_revs, ramps it to zero over the next revolution and applies zero from then --
+    its blocks are those of the gear driven so by hand -- and counts it in its health."""
+    cfg, spr, block = Config(), 512, 64
+    w = node_watchdog(cfg).watchdog_revs
+    last = 3  # drives for revolutions 0 … last
+    inbox = Inbox("test", maxsize=100000)
+    client.declare_subscriber(keys.topic("rig1", keys.SENSOR_ACCEL), inbox.callback)
+    proc = spawn("run", "plant", "--router", router, "--lockstep", "--speed", "4")
+    wait_alive(client, "rig1", "plant")
+    angle = np.linspace(0.0, 2 * np.pi, spr, endpoint=False)
+    drives = [np.stack([(r + 1) * 60.0 * np.cos(16 * angle), np.full(spr, 40.0 * r),
+                        -30.0 * np.sin(32 * angle)]) for r in range(last + 1)]
+    pub = session_as("allocator").declare_publisher(keys.topic("rig1", keys.ACTUATOR_DRIVE))
+    for rev, forces in enumerate(drives):
+        pub.put(ActuatorDrive(rig="rig1", seq=rev, rev=rev, forces=forces,
+                              command_seq=rev).encode())
+    pub.put(ActuatorDrive(rig="rig1", seq=last + 1, rev=10_000, command_seq=-1, watchdog=True,
+                          forces=drives[-1] * np.linspace(1.0, 0.0, spr)).encode())
+    end = (last + w + 4) * spr  # the run checked: up to 2 revolutions of zero drive
+    blocks: dict[int, SampleBlock] = {}
+    deadline = time.monotonic() + 60
+    while max(blocks, default=0) < end - block and time.monotonic() < deadline:
+        item = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+        if item is not None:
+            got = decode(item.payload, SampleBlock)
+            blocks[got.first_index] = got
+    counters = {}
+    for reply in client.get(keys.health("rig1", "plant"), timeout=5.0):
+        if reply.ok is not None:
+            counters = decode(reply.ok.payload.to_bytes(), Health).counters
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0
+    held = [drives[last]] * w
+    ramp = drives[last] * np.linspace(1.0, 0.0, spr)  # from full to exactly 0 over one rev
+    gear = gear_plant(cfg)  # the gear driven by hand: drive, held, ramped, zero
+    expected = np.concatenate([gear.step(forces).sensors for forces in
+                               [*drives, *held, ramp, None, None] for _ in range(spr // block)],
+                              axis=1)
+    checked = range(last * spr, end, block)  # the last drive, its hold, ramp and zeros
+    assert set(checked) <= set(blocks)  # every block of them arrived
+    for first in checked:
+        np.testing.assert_allclose(blocks[first].samples, expected[:, first:first + block],
+                                   rtol=1e-12, atol=1e-12)
+    assert counters["watchdog_ramps"] == 1 and counters["late_drives"] == 0

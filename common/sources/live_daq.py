@@ -25,9 +25,11 @@ period measured last (``60 / speed_rpm`` s), as the plant holds it for one sampl
     out[j] = volts[floor(j · samples_per_rev / M)],  j = 0 … M - 1,  M = round(fs · period)  (3)
 
 A new drive starts when the revolution playing ends; without one the last revolution plays
-again (the drive is a periodic force), until the watchdog zeroes it. The output's phase is
-not locked to the shaft's angle: it lags by the output buffer's length (constant at a
-constant speed), for the controller's secondary-path identification to absorb.
+again (the drive is a periodic force), until the watchdog zeroes it -- except a revolution
+queued to play once (the revolution watchdog's ramp to zero,
+:class:`meshguard.common.control.drive_schedule.NodeWatchdog`), which zeros follow. The
+output's phase is not locked to the shaft's angle: it lags by the output buffer's length
+(constant at a constant speed), for the controller's secondary-path identification to absorb.
 """
 
 from __future__ import annotations
@@ -257,11 +259,14 @@ def drive_samples(volts: ArrayLike, *, period_s: float, fs_hz: float) -> FloatAr
 
 @dataclass(frozen=True)
 class PlayerState:
-    """The revolution playing (R, M) volts and the next sample of it; the one to follow."""
+    """The revolution playing (R, M) volts and the next sample of it; the one to follow;
+    whether each plays again when it ends with nothing queued (else zeros follow)."""
 
     playing: FloatArray
     position: int = 0
     pending: FloatArray | None = None
+    repeat: bool = True
+    pending_repeat: bool = True
 
 
 @dataclass(frozen=True)
@@ -274,12 +279,14 @@ class DrivePlayer:
         """Nothing to play: zeros until a revolution is queued, which then starts at once."""
         return PlayerState(playing=np.zeros((self.outputs, 0)))
 
-    def queue(self, state: PlayerState, revolution: FloatArray) -> PlayerState:
-        """Play ``revolution`` (R, M) when the one playing ends (replacing one queued)."""
+    def queue(self, state: PlayerState, revolution: FloatArray, *, repeat: bool = True
+              ) -> PlayerState:
+        """Play ``revolution`` (R, M) when the one playing ends (replacing one queued); with
+        ``repeat`` False only once, zeros after it."""
         if revolution.ndim != 2 or revolution.shape[0] != self.outputs:
             raise ValueError(f"revolution of shape {revolution.shape}: expected "
                              f"({self.outputs}, M)")
-        return replace(state, pending=revolution)
+        return replace(state, pending=revolution, pending_repeat=repeat)
 
     def play(self, state: PlayerState, n: int, *, live: bool) -> tuple[PlayerState, FloatArray]:
         """The next ``n`` output samples (R, n), zeros where not ``live`` (the playing
@@ -290,8 +297,12 @@ class DrivePlayer:
             if state.position >= state.playing.shape[1]:
                 if state.pending is None and state.playing.shape[1] == 0:
                     break  # nothing ever queued: zeros
-                nxt = state.playing if state.pending is None else state.pending
-                state = PlayerState(playing=nxt, position=0)
+                if state.pending is not None:
+                    state = PlayerState(playing=state.pending, repeat=state.pending_repeat)
+                elif state.repeat:
+                    state = replace(state, position=0)
+                else:
+                    state = PlayerState(playing=np.zeros_like(state.playing))
             take = min(n - done, state.playing.shape[1] - state.position)
             out[:, done:done + take] = state.playing[:, state.position:state.position + take]
             state = replace(state, position=state.position + take)

@@ -15,6 +15,16 @@ measured speed, and kicks the driver's hardware watchdog (if it has one); a node
 driver has no outputs counts the drive as ignored. The revolution a drive is addressed to
 is not honoured: the outputs are not locked to the shaft's angle.
 
+Two watchdogs zero the outputs on their own. The time watchdog
+(:class:`~meshguard.common.sources.live_daq.DriveWatchdog`, ``timeout_s`` on the sample clock)
+writes zeros while the last valid drive is too old. The revolution watchdog
+(:class:`~meshguard.common.control.drive_schedule.NodeWatchdog`, the plant's: by default
+:func:`~meshguard.common.sources.sensor_node.node_watchdog` of the default configuration) is
+judged on the node's own revolutions as each begins (its first block handed out): a valid
+drive counts for the first revolution not yet begun when it came, whatever it is addressed to;
+when the judgement is the ramp, that drive plays once ramped to zero after the output
+revolution playing, then zeros, until a valid drive comes (counted in ``watchdog_ramps``).
+
 The published sample index starts at 0 with the first revolution the tracker completes,
 the angle of a block is ``2π first_index / samples_per_rev``, as for a replay.
 """
@@ -28,6 +38,8 @@ from typing import Protocol
 import numpy as np
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.config import Config
+from meshguard.common.control.drive_schedule import NodeWatchdog
 from meshguard.common.dsp.order_stream import OrderStream
 from meshguard.common.sources.live_daq import (
     DrivePlayer,
@@ -43,6 +55,7 @@ from meshguard.common.sources.sensor_node import (
     Mounting,
     NodeBlock,
     NodeInfo,
+    node_watchdog,
 )
 
 __all__ = ["DeviceError", "LiveDriver", "LiveNode"]
@@ -99,7 +112,8 @@ class LiveNode:
     def __init__(self, driver: LiveDriver, tracker: OrderStream, *, source: str,
                  block_samples: int, scale: Sequence[float] | None, scaling: DriveScaling,
                  watchdog: DriveWatchdog, read_samples: int,
-                 mounting: Mounting = "housing") -> None:
+                 mounting: Mounting = "housing",
+                 revolution_watchdog: NodeWatchdog | None = None) -> None:
         spr = tracker.samples_per_rev
         if isinstance(block_samples, bool) or block_samples < 1 or spr % block_samples:
             raise ValueError(f"Parameter {block_samples=} must divide samples_per_rev={spr}!")
@@ -119,6 +133,10 @@ class LiveNode:
         self._source, self._block, self._read = source, block_samples, read_samples
         self._gains = gains
         self._scaling, self._watchdog = scaling, watchdog
+        self._hold = node_watchdog(Config()) if revolution_watchdog is None \
+            else revolution_watchdog
+        self._volts: FloatArray | None = None  # the newest valid drive, V (3, samples_per_rev)
+        self._volts_rev = 0  # the revolution it counts for: the first not begun when it came
         self._player = DrivePlayer(driver.outputs)
         self._play: PlayerState = self._player.initial()
         self._wd = WatchdogState()
@@ -131,41 +149,44 @@ class LiveNode:
             else tracker.nominal_speed_rpm
         self._clock_s = 0.0
         self._next = 0
-        self._applied = self._ignored = self._clipped = 0
+        self._applied = self._ignored = self._clipped = self._ramps = 0
 
     # -- the sensor-node interface ------------------------------------------------------
     def info(self) -> NodeInfo:
         return NodeInfo(source=self._source, samples_per_rev=self._tracker.samples_per_rev,
                         block_samples=self._block, channels=self._channels,
                         speed_rpm=self._speed_rpm, next_index=self._next,
-                        drives_applied=self._applied, drives_ignored=self._ignored)
+                        drives_applied=self._applied, drives_ignored=self._ignored,
+                        watchdog_ramps=self._ramps)
 
     def drive_outcome(self) -> DriveOutcome:
         return "applied" if self._driver.outputs else "ignored"
 
     def offer(self, rev: int, forces: FloatArray) -> None:
         """Played from the end of the output revolution playing (the outputs are not locked
-        to the shaft's angle, so ``rev`` is not honoured); counted as ignored without
-        outputs."""
+        to the shaft's angle, so ``rev`` is not honoured: the drive counts for the first
+        revolution not yet begun); counted as ignored without outputs."""
         if not self._driver.outputs:
             self._ignored += 1
             return
+        spr = self._tracker.samples_per_rev
         volts, clipped = self._scaling.volts(forces)
-        revolution = drive_samples(volts, period_s=60.0 / self._speed_rpm,
-                                   fs_hz=self._driver.fs_hz)
-        self._play = self._player.queue(self._play, revolution)
+        self._volts, self._volts_rev = volts, -(-self._next // spr)
+        self._play = self._player.queue(self._play, self._output_revolution(volts))
         self._wd = self._watchdog.on_drive(self._wd, self._clock_s)
         self._driver.kick()
         self._applied += 1
         self._clipped += clipped
 
     def step(self, drive: FloatArray | None = None) -> NodeBlock:
+        spr = self._tracker.samples_per_rev
         if drive is not None:
-            self.offer(self._next // self._tracker.samples_per_rev, drive)
+            self.offer(self._next // spr, drive)
+        offset = self._next % spr
+        if offset == 0:
+            self._start_revolution(self._next // spr)
         while self._pending.shape[1] < self._block:
             self._acquire()
-        spr = self._tracker.samples_per_rev
-        offset = self._next % spr
         speed, start_s = self._revs[0]
         block = NodeBlock(first_index=self._next, angle_rad=2 * np.pi * self._next / spr,
                           samples=self._pending[:, :self._block].copy(), speed_rpm=speed,
@@ -192,6 +213,20 @@ class LiveNode:
         return self._clipped
 
     # -- internals ----------------------------------------------------------------------
+    def _output_revolution(self, volts: FloatArray) -> FloatArray:
+        """One revolution of ``volts`` as output samples at the last measured speed."""
+        return drive_samples(volts, period_s=60.0 / self._speed_rpm, fs_hz=self._driver.fs_hz)
+
+    def _start_revolution(self, rev: int) -> None:
+        """Revolution ``rev`` begins (its first block is handed out): the revolution watchdog
+        judges the newest drive; when it says ramp, the outputs play that drive ramped to
+        zero once after the revolution playing, then zeros."""
+        phase, ramp = self._hold.revolution(self._volts, rev - self._volts_rev)
+        if phase == "ramp" and ramp is not None:
+            self._play = self._player.queue(self._play, self._output_revolution(ramp),
+                                            repeat=False)
+            self._ramps += 1
+
     def _acquire(self) -> None:
         raw = self._driver.read(self._read)
         if raw.shape != (len(self._driver.channels), self._read):

@@ -41,7 +41,7 @@ import numpy as np
 
 from meshguard.common.arrays import FloatArray
 from meshguard.common.config import Config
-from meshguard.common.control.drive_schedule import DriveSchedule
+from meshguard.common.control.drive_schedule import DriveSchedule, NodeWatchdog
 from meshguard.common.dsp.order_tracking import AngleDomain, Mode, order_track
 from meshguard.common.sources.plant_config import gear_plant
 from meshguard.common.sources.recordings import Recording, read_recording
@@ -56,6 +56,7 @@ __all__ = [
     "ReplayNode",
     "SensorNode",
     "Tracking",
+    "node_watchdog",
     "open_replay",
 ]
 
@@ -128,6 +129,7 @@ class NodeInfo:
     drives_applied: int
     drives_ignored: int
     late_drives: int = 0  # drives addressed to a revolution already begun (applied from the next)
+    watchdog_ramps: int = 0  # times the node's own watchdog ramped its drive to zero
 
 
 class SensorNode(Protocol):
@@ -159,6 +161,14 @@ class SensorNode(Protocol):
         ...
 
 
+def node_watchdog(cfg: Config) -> NodeWatchdog:
+    """The sensor node's own drive watchdog of ``cfg``
+    (:class:`~meshguard.common.control.drive_schedule.NodeWatchdog`): ``allocator.watchdog_revs
+    + 1`` revolutions held, one more than the allocator waits for commands, so the allocator's
+    own ramp comes first while it runs."""
+    return NodeWatchdog(cfg.allocator.watchdog_revs + 1)
+
+
 # --------------------------------------------------------------------------------------
 # The simulated gear
 # --------------------------------------------------------------------------------------
@@ -166,13 +176,14 @@ class PlantNode:
     """:class:`meshguard.common.model.gear_plant.GearPlant` behind the sensor-node interface:
     the rows of the accelerometers ``plant.sensors`` names (``accel0`` … at 0°, 240°, 120°,
     the report's three), each drive applied over whole revolutions from the one it is
-    addressed to (:class:`meshguard.common.control.drive_schedule.DriveSchedule`)."""
+    addressed to, and ramped to zero by the node's own watchdog when no drive comes
+    (:class:`meshguard.common.control.drive_schedule.DriveSchedule`, :func:`node_watchdog`)."""
 
     def __init__(self, cfg: Config) -> None:
         self._plant = gear_plant(cfg)
         self._speed_rpm = cfg.gear.speed_rpm
         self._rows = list(cfg.plant.sensors)
-        self._schedule = DriveSchedule(self._plant.samples_per_rev)
+        self._schedule = DriveSchedule(self._plant.samples_per_rev, node_watchdog(cfg))
         wire = tangential_channels(rows=self._rows)
         self._channels = tuple(
             ChannelInfo(name, mounting, float(angle), unit, float(sensitivity))
@@ -185,7 +196,7 @@ class PlantNode:
                         block_samples=self._plant.block_samples, channels=self._channels,
                         speed_rpm=self._speed_rpm, next_index=self._plant.next_index,
                         drives_applied=self._schedule.received, drives_ignored=0,
-                        late_drives=self._schedule.late)
+                        late_drives=self._schedule.late, watchdog_ramps=self._schedule.ramps)
 
     def drive_outcome(self) -> DriveOutcome:
         return "applied"
