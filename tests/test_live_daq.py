@@ -236,6 +236,18 @@ def test_player_switches_at_the_revolutions_end_and_repeats() -> None:
         player.queue(state, np.zeros((3, 4)))
 
 
+def test_a_revolution_queued_to_play_once_is_followed_by_zeros() -> None:
+    player = DrivePlayer(1)
+    state, out = player.play(player.queue(player.initial(), np.array([[1.0, 2.0]])), 3,
+                             live=True)
+    np.testing.assert_array_equal(out, [[1, 2, 1]])
+    state = player.queue(state, np.array([[4.0, 3.0]]), repeat=False)  # a ramp, say
+    state, out = player.play(state, 6, live=True)
+    np.testing.assert_array_equal(out, [[2, 4, 3, 0, 0, 0]])  # once, then zeros
+    state, out = player.play(player.queue(state, np.array([[5.0, 6.0]])), 5, live=True)
+    np.testing.assert_array_equal(out, [[0, 5, 6, 5, 6]])  # a new one repeats again
+
+
 # --------------------------------------------------------------------------------------
 # The live node on a fake driver
 # --------------------------------------------------------------------------------------
