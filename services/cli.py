@@ -322,13 +322,13 @@ def _with_stop(fn: Callable[[Any], int]) -> int:
 
 
 def run_plant(args: argparse.Namespace) -> int:
-    from meshguard.services.plant.service import PlantOptions
     from meshguard.services.plant.service import run as run_service
     from meshguard.services.runtime import serve, setup_logging
+    from meshguard.services.sensor_wiring import NodeOptions
 
     cfg = load_config(args)
     setup_logging("plant")
-    opts = PlantOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
+    opts = NodeOptions(speed=args.speed, lockstep=args.lockstep, revs=args.revs)
     creds = credentials_dir(args)
     return serve("plant", cfg.bus.router_endpoint, creds,
                  lambda stop: run_service(cfg, opts, stop, creds), rig=cfg.rig)
@@ -336,10 +336,10 @@ def run_plant(args: argparse.Namespace) -> int:
 
 def run_daq(args: argparse.Namespace) -> int:
     from meshguard.common.sources.live_daq import is_live_source
-    from meshguard.services.daq.service import check_rows
     from meshguard.services.daq.service import run as run_service
     from meshguard.services.daq_options import live_from_args, replay_from_args
     from meshguard.services.runtime import serve, setup_logging
+    from meshguard.services.sensor_wiring import check_rows
 
     cfg = load_config(args)
     live = is_live_source(args.source)

@@ -19,8 +19,8 @@ from meshguard.common.wire import history, keys
 from meshguard.common.wire.messages import Alert
 from meshguard.services import alerts
 from meshguard.services.monitor.service import MonitorNode
-from tests.conftest import Spawn
-from tests.test_viewer_bus import HISTORY, TIMEOUT_S, Answerer, stored, until
+from tests.conftest import Spawn, until
+from tests.test_viewer_bus import HISTORY, TIMEOUT_S, Answerer, stored
 
 
 class R(NamedTuple):
