@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from meshguard.services.cli import main
-from tests.conftest import ROOT, Spawn
+from tests.conftest import ROOT, Spawn, until
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -86,6 +86,15 @@ def test_a_bad_endpoint_in_the_config_file_exits_2(tmp_path: Path) -> None:
         proc = run_cli(*args, "--config", str(path), timeout=30)
         assert proc.returncode == 2, proc.stderr
         assert "missing :PORT" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_ps_shows_what_runs(router: str, spawn: Spawn) -> None:
+    """A service's process title is ``meshguard <service> <rig>``, not ``python -m ...``."""
+    plant = spawn("run", "plant", "--router", router, "--rig", "bench-2")
+    cmdline = Path(f"/proc/{plant.pid}/cmdline")
+    shown = until(lambda: cmdline.read_bytes().replace(b"\0", b" ").strip().decode()
+                  if b"python" not in cmdline.read_bytes() else "", 30, "the process title")
+    assert shown == "meshguard plant bench-2"
 
 
 def test_echo_prints_json_lines(router: str, spawn: Spawn) -> None:
