@@ -40,12 +40,12 @@ def stored(session: zenoh.Session) -> list[Alert]:
 
 
 @pytest.mark.timeout(300)
-def test_no_false_alarm_and_no_lost_alert_after_kill_9_of_the_router(tmp_path: Path,
-                                                                      creds: Path) -> None:
+def test_no_false_alarm_and_no_lost_alert_after_kill_9_of_the_router(
+        tmp_path: Path, own_deployment: Path) -> None:
     up = Up(tmp_path, "--speed", "1", "--control", "off")
     try:
         router_pid = up.wait_up({"router", *SERVICES})["router"]
-        with zenoh.open(client_config_for(creds, "viewer", up.endpoint)) as session:
+        with zenoh.open(client_config_for(own_deployment, "viewer", up.endpoint)) as session:
             live: list[Alert] = []
             blocks: list[tuple[float, int]] = []  # (arrival, rev)
 
