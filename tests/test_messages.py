@@ -24,12 +24,12 @@ import types
 import typing
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -61,6 +61,10 @@ EPOCH = 0x0123456789ABCDEF
 WIRE_FORMAT_DOC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
 FAST = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+# the fuzz tests: the same examples every run and no example database, so that a red run is
+# a bug in the decoder, reproducible by running the test again, never a random draw
+FUZZ = settings(FAST, derandomize=True, database=None)
+SNAN_F4 = b"\x01\x00\x80\x7f"  # a float32 signalling NaN: numpy warns when it casts it
 
 
 # ---------------------------------------------------------------------------------------------
@@ -540,6 +544,11 @@ def _element(value: float) -> Callable[[dict[str, Any]], Any]:
     return edit
 
 
+def _f4_signalling_nan(arr: dict[str, Any]) -> Any:
+    f4 = _wire_array(_array_of(arr), "<f4")
+    return {**f4, "data": SNAN_F4 + f4["data"][4:]}
+
+
 def _reshape(shape: Callable[[tuple[int, ...]], tuple[int, ...]]) -> Callable[[dict], Any]:
     return lambda arr: _wire_array(_array_of(arr).reshape(shape(_array_of(arr).shape)),
                                    arr["dtype"])
@@ -612,6 +621,7 @@ def _array_cases(cls: type[Message], name: str) -> list[Any]:
         (f"{name}.shape=huge", _edit_array(name, _with(shape=[2**31 + 1], data=b"")),
          InvalidValue),
         (f"{name}.f4", _edit_array(name, lambda a: _wire_array(_array_of(a), "<f4")), None),
+        (f"{name}.f4-snan", _edit_array(name, _f4_signalling_nan), InvalidValue),
     ]
     if _array_of(_wire_map(cls)[name]).ndim > 1:
         cases.append((f"{name}.flattened", _edit_array(name, _reshape(lambda s: (math.prod(s),))),
@@ -850,21 +860,19 @@ def _check_all_decoders(data: bytes) -> None:
         _assert_contract(data, cls)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(FUZZ, max_examples=400)
 @given(data=st.binary(max_size=400))
 def test_fuzz_random_bytes(data: bytes) -> None:
     _check_all_decoders(data)
 
 
-@settings(max_examples=300, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=300)
 @given(obj=OBJECTS | st.dictionaries(KEYS, OBJECTS, max_size=8))
 def test_fuzz_random_msgpack_objects(obj: Any) -> None:
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=150, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=150)
 @given(data=st.data(), cls=CLASSES)
 def test_fuzz_header_with_random_fields(data: st.DataObject, cls: type[Message]) -> None:
     names = [f.name for f in dataclasses.fields(cls)]
@@ -874,8 +882,7 @@ def test_fuzz_header_with_random_fields(data: st.DataObject, cls: type[Message])
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=400, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=400)
 @given(data=st.data(), cls=CLASSES, value=OBJECTS)
 def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value: Any) -> None:
     obj = _wire_map(cls)
@@ -887,8 +894,7 @@ def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value:
         assert isinstance(_outcome(packed, cls), MessageError)
 
 
-@settings(max_examples=300, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=300)
 @given(data=st.data(), value=OBJECTS)
 def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
     cls = data.draw(st.sampled_from([SampleBlock, SensorInfo, ActuatorDrive, ControlCommand,
@@ -900,16 +906,31 @@ def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=400, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
-@given(data=st.data(), cls=CLASSES)
-def test_fuzz_bit_flips_and_byte_edits(data: st.DataObject, cls: type[Message]) -> None:
-    raw = bytearray(_pack(_wire_map(cls)))
-    for _ in range(data.draw(st.integers(1, 3))):
-        i = data.draw(st.integers(0, len(raw) - 1))
-        raw[i] = data.draw(st.sampled_from([raw[i] ^ (1 << data.draw(st.integers(0, 7))),
-                                            data.draw(st.integers(0, 255))]))
-    _check_all_decoders(bytes(raw))
+ByteEdit = tuple[int, Literal["flip", "set"], int]
+# (position, modulo the message's length; flip bit ``value % 8`` or set the byte to ``value``)
+BYTE_EDITS = st.lists(st.tuples(st.integers(0, 2**16), st.sampled_from(["flip", "set"]),
+                                st.integers(0, 255)), min_size=1, max_size=3)
+
+
+def _edited(raw: bytes, edits: list[ByteEdit]) -> bytes:
+    out = bytearray(raw)
+    for pos, how, value in edits:
+        i = pos % len(out)
+        out[i] = out[i] ^ (1 << value % 8) if how == "flip" else value
+    return bytes(out)
+
+
+def _overwrite_array_start(cls: type[Message], name: str, data: bytes) -> list[ByteEdit]:
+    """The edits that overwrite the first bytes of array ``name`` in ``cls``'s wire bytes."""
+    start = _pack(_wire_map(cls)).index(_wire_map(cls)[name]["data"])
+    return [(start + k, "set", b) for k, b in enumerate(data)]
+
+
+@settings(FUZZ, max_examples=400)
+@given(cls=CLASSES, edits=BYTE_EDITS)
+@example(cls=TfdFrame, edits=_overwrite_array_start(TfdFrame, "image", SNAN_F4))  # seen once
+def test_fuzz_bit_flips_and_byte_edits(cls: type[Message], edits: list[ByteEdit]) -> None:
+    _check_all_decoders(_edited(_pack(_wire_map(cls)), edits))
 
 
 # ---------------------------------------------------------------------------------------------

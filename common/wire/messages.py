@@ -221,7 +221,10 @@ def decode_array(name: str, obj: Any) -> FloatArray:
     expected = math.prod(shape) * np.dtype(dtype).itemsize
     if expected != len(data) or expected > MAX_ARRAY_BYTES:
         raise InvalidValue(f"{name}: {len(data)} bytes do not match shape {shape} of {dtype}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+    wire = np.frombuffer(data, dtype=dtype).reshape(shape)
+    if not np.all(np.isfinite(wire)):  # in the wire dtype: a cast of a signalling NaN warns
+        raise InvalidValue(f"{name} contains non-finite values")
+    return wire.astype(np.float64)
 
 
 @dataclass(frozen=True, kw_only=True)
