@@ -58,6 +58,7 @@ from meshguard.common.wire.messages import (
 RIG = "rig-1"
 T_NS = 1_700_000_000_000_000_000
 EPOCH = 0x0123456789ABCDEF
+STREAM = 0x7EDCBA9876543210  # the sensor stream a control message's revolutions count in
 WIRE_FORMAT_DOC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
 FAST = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
@@ -98,13 +99,13 @@ def _sensor_info() -> SensorInfo:
 def _actuator_drive() -> ActuatorDrive:
     return ActuatorDrive(rig=RIG, seq=3, t_ns=T_NS, rev=9,
                          forces=_rng().uniform(-500.0, 500.0, (3, 512)), command_seq=41,
-                         watchdog=True, clipped=True)
+                         watchdog=True, clipped=True, stream_epoch=STREAM)
 
 
 def _control_command() -> ControlCommand:
     return ControlCommand(rig=RIG, seq=41, t_ns=T_NS, apply_from_rev=9, orders=(16, 32),
                           w_n=np.array([12.5, -3.0]), v_n=np.array([0.25, 7.0]),
-                          mode="adaptive")
+                          mode="adaptive", stream_epoch=STREAM)
 
 
 def _controller_state() -> ControllerState:
@@ -113,12 +114,13 @@ def _controller_state() -> ControllerState:
                            command_w=np.array([12.5, 0.0]), command_v=np.array([0.25, 0.0]),
                            path_re=np.array([1e-3, 2e-3]), path_im=np.array([-2e-3, 0.0]),
                            late=1, rejected=0, gaps=2, clipped=False, watchdog=False,
-                           diverged=False)
+                           diverged=False, sensor_conflict=True, stream_epoch=STREAM)
 
 
 def _allocator_state() -> AllocatorState:
     return AllocatorState(rig=RIG, seq=9, t_ns=T_NS, rev=9, peak_force_n=120.0,
-                          max_residual=1e-9, clipped=False, watchdog=True, rejected=0, stale=1)
+                          max_residual=1e-9, clipped=False, watchdog=True, rejected=0, stale=1,
+                          sensor_conflict=True, stream_epoch=STREAM)
 
 
 def _alert() -> Alert:
@@ -658,17 +660,21 @@ def _range_cases(cls: type[Message]) -> list[Any]:
                      ("channel_mountings", ["gear_tangential"] * 3),
                      ("channel_units", ["g"] * 5), ("channel_units", ["g", "g", "g", "x" * 33])],
         ActuatorDrive: [("rev", -1), ("rev", 2**45 + 1), ("command_seq", -2),
-                        ("command_seq", 2**63)],
+                        ("command_seq", 2**63), ("stream_epoch", -1),
+                        ("stream_epoch", 2**63)],
         ControlCommand: [("apply_from_rev", -1), ("apply_from_rev", 2**45 + 1), ("orders", []),
                          ("orders", [0, 32]), ("orders", [16, 32769]), ("orders", [16, "a"]),
                          ("orders", [16, True]), ("orders", [16]), ("orders", [16, 16]),
-                         ("mode", "turbo"), ("mode", "Adaptive")],
+                         ("mode", "turbo"), ("mode", "Adaptive"), ("stream_epoch", -1),
+                         ("stream_epoch", 2**63)],
         ControllerState: [("cost", -1.0), ("rev", -1), ("rev", 2**45 + 1), ("late", -1),
                           ("rejected", 2**63), ("gaps", -1), ("mode", "turbo"),
-                          ("orders", [16]), ("orders", [16, 32, 48]), ("orders", [16, 16])],
+                          ("orders", [16]), ("orders", [16, 32, 48]), ("orders", [16, 16]),
+                          ("stream_epoch", -1), ("stream_epoch", 2**63)],
         AllocatorState: [("peak_force_n", -1.0), ("peak_force_n", 1.1e7),
                          ("max_residual", -1e-9), ("rev", -1), ("rev", 2**45 + 1),
-                         ("rejected", -1), ("stale", 2**63)],
+                         ("rejected", -1), ("stale", 2**63), ("stream_epoch", -1),
+                         ("stream_epoch", 2**63)],
         Alert: [("severity", "panic"), ("kind", "nonsense"), ("rev", -1), ("rev", 2**45 + 1),
                 ("tooth", -1), ("tooth", 10000), ("id", ""), ("id", "x" * 257),
                 ("angle_span_deg", [1.0]),
@@ -790,6 +796,18 @@ def test_missing_fields_with_defaults_take_the_default() -> None:
     del obj["watchdog"], obj["clipped"]
     drive = m.decode(_pack(obj), ActuatorDrive)
     assert drive.watchdog is False and drive.clipped is False
+
+
+@pytest.mark.parametrize("cls", [ActuatorDrive, ControlCommand, ControllerState, AllocatorState],
+                         ids=lambda c: c.__name__)
+def test_a_control_message_from_before_stream_epochs_still_decodes(cls: type[Message]) -> None:
+    """Without ``stream_epoch`` (and ``sensor_conflict``) a message means what it meant
+    before they were added: no stream named (0), no conflict."""
+    obj = {k: v for k, v in _wire_map(cls).items() if k not in ("stream_epoch",
+                                                                 "sensor_conflict")}
+    msg = m.decode(_pack(obj), cls)
+    assert msg.stream_epoch == 0  # type: ignore[attr-defined]
+    assert getattr(msg, "sensor_conflict", False) is False
 
 
 @pytest.mark.parametrize("name", ["t_ns", "epoch"])

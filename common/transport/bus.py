@@ -44,6 +44,7 @@ from meshguard.common.wire.messages import (
     new_epoch,
     process_epoch,
 )
+from meshguard.common.wire.stream_clock import ClockReading, StreamClock, StreamClockState
 
 log = logging.getLogger("meshguard.bus")
 M = TypeVar("M", bound=Message)
@@ -351,45 +352,105 @@ class HealthSource:
                       last_error_t_ns=None if last is None else last[0])
 
 
-class SampleInbox(Inbox):
-    """An inbox for ``sensor/accel`` that validates the blocks and assembles revolutions.
+class StreamInbox(Inbox):
+    """An inbox for ``sensor/accel`` that validates the blocks and runs each one through a
+    per-stream clock (common/wire/stream_clock.py): :meth:`read` returns the block and what it
+    was to the clock. A block of the current epoch off its track is rejected as
+    ``clock_jump`` (counted, logged with the rate limit, never the clock); a new track of the
+    clock is logged and counted in ``stream_restarts``. ``clock`` defaults to
+    :meth:`StreamClock.following` (every new epoch at once, every index of its epoch)."""
+
+    def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096, *,
+                 clock: StreamClock | None = None) -> None:
+        super().__init__(service, maxsize)
+        self.samples_per_rev = samples_per_rev
+        self.clock = clock or StreamClock.following(samples_per_rev)
+        self.clock_state = StreamClockState()
+        self.last_block_samples = 0
+
+    def _admit(self, block: SampleBlock) -> bool:
+        """Whether ``block`` may reach the clock (a subclass's checks; counted if not)."""
+        if block.samples_per_rev != self.samples_per_rev:
+            self.rejects.add("value", f"samples_per_rev {block.samples_per_rev}, configured "
+                                      f"{self.samples_per_rev}")
+            return False
+        return True
+
+    def read(self, item: Received) -> tuple[SampleBlock, ClockReading] | None:
+        """Validate ``item`` as a block and clock it; None if it was rejected."""
+        block = self.decode(item, SampleBlock)
+        if block is None or not self._admit(block):
+            return None
+        self.clock_state, reading = self.clock.on_block(
+            self.clock_state, epoch=block.epoch, first_index=block.first_index, n=block.n)
+        if reading.kind == "clock_jump":
+            self.rejects.add("clock_jump", f"{item.key}: a block at index {block.first_index} "
+                                           f"of epoch {block.epoch:x}, whose clock is at "
+                                           f"revolution {reading.rev}")
+        elif reading.kind == "new_track" and self.restarts:
+            log.info("%s: a new sensor stream (epoch %x, from index %d): a new clock",
+                     self.rejects.service, block.epoch, block.first_index)
+        return block, reading
+
+    @property
+    def restarts(self) -> int:
+        """New tracks the clock took after the first (restarted sensor nodes, say)."""
+        return max(0, self.clock_state.tracks - 1)
+
+    def counts(self) -> health.InboxCounts:
+        return replace(super().counts(), stream_restarts=self.restarts)
+
+    def clock_counters(self) -> dict[str, int]:
+        """The clock's own counts for a service's health (``Bus.add_counters``):
+        ``other_stream_blocks`` (blocks of another epoch that were not the clock) and
+        ``sensor_conflicts`` (times two streams began to be live at once)."""
+        state = self.clock_state
+        return {"other_stream_blocks": state.other_blocks, "sensor_conflicts": state.conflicts}
+
+    def backlog_samples(self) -> int:
+        """Samples waiting in the queue (approximate: block size from the last block)."""
+        return self._q.qsize() * self.last_block_samples
+
+
+class SampleInbox(StreamInbox):
+    """A :class:`StreamInbox` that assembles the revolutions of the stream that is its clock.
 
     A block with another number of rows than ``channels`` is rejected and counted (reason
-    ``channels``); with ``channels=None`` the first block of each stream (epoch) fixes its
-    rows (1–16, :attr:`stream_channels`) and a later block of that stream with other rows is
-    rejected. A block of another epoch than the last one (the sensor node restarted, its
-    indices counting from 0 again, perhaps with other channels) starts the assembly afresh
-    (:func:`revolution.restart`, counted in ``restarts``) instead of being ignored until it
-    passes the old index; a consumer that reads rows by name asks ``sensor/info`` again then.
+    ``channels``); with ``channels=None`` the first block of each stream fixes its rows (1–16,
+    :attr:`stream_channels`) and a later block of that stream with other rows is rejected.
+    Only the clock's track is assembled; when a new track becomes the clock (the sensor node
+    restarted, its indices counting from 0 again, perhaps with other channels; or, with a
+    clock that allows it, its stream resumed further on) the assembly starts afresh
+    (:func:`revolution.restart`) instead of ignoring the stream until it passes the old index;
+    a consumer that reads rows by name asks ``sensor/info`` again then.
     """
 
     def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096, *,
-                 channels: int | None = 3) -> None:
-        super().__init__(service, maxsize)
-        self.samples_per_rev = samples_per_rev
+                 channels: int | None = 3, clock: StreamClock | None = None) -> None:
+        super().__init__(service, samples_per_rev, maxsize, clock=clock)
         self.channels = channels  # rows a block must have (None: those of its stream)
         self.assembler = AssemblerState(samples_per_rev, channels or 1)
-        self.last_block_samples = 0
         self.epoch: int | None = None  # of the stream being assembled
-        self.restarts = 0
 
     @property
     def stream_channels(self) -> int:
         """Rows of the blocks of the stream being assembled."""
         return self.assembler.channels
 
-    def _reject_rows(self, rows: int) -> list[Revolution]:
+    def _reject_rows(self, rows: int) -> None:
         self.rejects.add("channels", f"a block of {rows} rows; "
                                      f"{self.channels or self.stream_channels} expected")
-        return []
 
-    def backlog_samples(self) -> int:
-        """Samples waiting in the queue (approximate: block size from the last block)."""
-        return self._q.qsize() * self.last_block_samples
+    def _admit(self, block: SampleBlock) -> bool:
+        if not super()._admit(block):
+            return False
+        if self.channels is not None and block.channels != self.channels:
+            self._reject_rows(block.channels)
+            return False
+        return True
 
     def counts(self) -> health.InboxCounts:
-        return replace(super().counts(), stream_restarts=self.restarts,
-                       incomplete_revs=self.assembler.dropped)
+        return replace(super().counts(), incomplete_revs=self.assembler.dropped)
 
     @property
     def lost(self) -> int:
@@ -404,25 +465,18 @@ class SampleInbox(Inbox):
 
     def revolutions_of(self, item: Received) -> list[Revolution]:
         """Validate ``item`` as a block and return the revolutions it completed."""
-        block = self.decode(item, SampleBlock)
-        if block is None:
+        got = self.read(item)
+        if got is None:
             return []
-        if block.samples_per_rev != self.samples_per_rev:
-            self.rejects.add("value", f"samples_per_rev {block.samples_per_rev}, configured "
-                                      f"{self.samples_per_rev}")
-            return []
-        if block.epoch != self.epoch:
-            if self.channels is not None and block.channels != self.channels:
-                return self._reject_rows(block.channels)
-            if self.epoch is not None:
-                self.restarts += 1
-                log.info("%s: a new sensor stream (epoch %x after %x): revolutions are "
-                         "assembled afresh from index %d", self.rejects.service, block.epoch,
-                         self.epoch, block.first_index)
+        block, reading = got
+        if reading.kind == "new_track":
             self.assembler = restart(self.assembler, channels=block.channels)
             self.epoch = block.epoch
+        elif reading.kind != "on_track":
+            return []
         elif block.channels != self.stream_channels:
-            return self._reject_rows(block.channels)
+            self._reject_rows(block.channels)
+            return []
         self.last_block_samples = block.n
         return feed(self.assembler, block.first_index, block.angle_rad, block.samples)
 

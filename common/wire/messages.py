@@ -14,6 +14,12 @@ complex, float16, object, …) is refused with :class:`TypeError`. A field can n
 in its metadata (``field(metadata={"wire_dtype": "<f4"})``, as ``TfdFrame.image`` does); the
 receiver always gets float64.
 
+A message that names a revolution of the sensor node's clock (``rev``, ``apply_from_rev``) of
+the control path also names the stream it counts in: ``stream_epoch``, the ``epoch`` of the
+sensor stream (the ``sample_block`` headers) whose revolutions they are, 0 for none (the
+start-up handshake before any block, or a sender older than the field), because a restarted
+sensor node counts its revolutions from 0 again (ARCHITECTURE.md, Timing model).
+
 Every number is range-checked so that nothing that passes the decoder can overflow a consumer:
 integers fit int64 (SQLite), sample indices stay below ``MAX_SAMPLE_INDEX`` = 2⁴⁸ so a block's
 revolution is below 2⁴⁴, and every ``rev`` field is at most ``MAX_REV`` = 2⁴⁵ (room for a
@@ -532,7 +538,8 @@ class ActuatorDrive(Message):
 
     ``forces`` has shape (3, samples_per_rev); the sensor node holds sample k for one sample
     period from the revolution's k-th sample. ``watchdog`` marks safe-state drives (ramp to
-    zero, then zero); ``clipped`` marks drives limited by force or slew limits.
+    zero, then zero); ``clipped`` marks drives limited by force or slew limits;
+    ``stream_epoch`` is the sensor stream whose revolution ``rev`` is (0: none yet).
     """
 
     TYPE: ClassVar[str] = "actuator_drive"
@@ -541,11 +548,13 @@ class ActuatorDrive(Message):
     command_seq: int  # seq of the control command this drive realises, −1 for none
     watchdog: bool = False
     clipped: bool = False
+    stream_epoch: int = 0
 
     def check(self) -> None:
         super().check()
         _rev("rev", self.rev)
         _int_range("command_seq", self.command_seq, -1, MAX_INT64)
+        _counters(self, "stream_epoch")
         _array_shape("forces", self.forces, 2)
         if self.forces.shape[0] != 3 or not 16 <= self.forces.shape[1] <= 65536:
             raise InvalidValue(f"forces shape {self.forces.shape}, expected (3, spr)")
@@ -555,8 +564,10 @@ class ActuatorDrive(Message):
 @dataclass(frozen=True, kw_only=True)
 class ControlCommand(Message):
     """``control/command``: the secondary force ΔF(θ) = Σ w_n cos nθ + v_n sin nθ (N) to apply
-    from revolution ``apply_from_rev`` on (eq. 4.4, one term per controlled order). The
-    arrays are named ``w_n``/``v_n`` because ``v`` is the header's schema version."""
+    from revolution ``apply_from_rev`` on (eq. 4.4, one term per controlled order) of the
+    sensor stream ``stream_epoch`` (0: the stream that is, or will be, running: the start-up
+    handshake). The arrays are named ``w_n``/``v_n`` because ``v`` is the header's schema
+    version."""
 
     TYPE: ClassVar[str] = "control_command"
     apply_from_rev: int
@@ -564,10 +575,12 @@ class ControlCommand(Message):
     w_n: FloatArray  # (n_orders,) in-phase amplitudes, N
     v_n: FloatArray  # (n_orders,) quadrature amplitudes, N
     mode: Mode
+    stream_epoch: int = 0
 
     def check(self) -> None:
         super().check()
         _rev("apply_from_rev", self.apply_from_rev)
+        _counters(self, "stream_epoch")
         _orders(self.orders)
         _per_order(self, ("w_n", "v_n"), MAX_FORCE_N)
 
@@ -579,7 +592,10 @@ class ControllerState(Message):
     Per-order arrays as in :class:`ControlCommand`: entry i belongs to ``orders[i]``.
     ``cost`` is the mean-square torsional (mesh) acceleration error over the revolution,
     (m/s²)² (eq. 4.1); ``error_amplitude`` in m/s²; ``command_w``/``command_v`` in N;
-    ``path_re``/``path_im`` the secondary-path estimate in (m/s²)/N.
+    ``path_re``/``path_im`` the secondary-path estimate in (m/s²)/N. ``rev`` counts in the
+    sensor stream ``stream_epoch``. ``sensor_conflict``: two sensor streams are live on the
+    rig's ``sensor/accel`` at once (common/wire/stream_clock.py), so the command is zero
+    (mode ``safe``) until one is left.
     """
 
     TYPE: ClassVar[str] = "controller_state"
@@ -598,6 +614,8 @@ class ControllerState(Message):
     clipped: bool
     watchdog: bool
     diverged: bool
+    sensor_conflict: bool = False
+    stream_epoch: int = 0
 
     def check(self) -> None:
         super().check()
@@ -606,12 +624,14 @@ class ControllerState(Message):
         _orders(self.orders)
         _per_order(self, ("command_w", "command_v"), MAX_FORCE_N)
         _per_order(self, ("error_amplitude", "path_re", "path_im"), 1e300)
-        _counters(self, "late", "rejected", "gaps")
+        _counters(self, "late", "rejected", "gaps", "stream_epoch")
 
 
 @dataclass(frozen=True, kw_only=True)
 class AllocatorState(Message):
-    """``control/state`` from the allocator, once per drive it publishes."""
+    """``control/state`` from the allocator, once per drive it publishes (for revolution
+    ``rev`` of the sensor stream ``stream_epoch``). ``sensor_conflict``: two sensor streams
+    are live at once, so the drive is zero until one is left."""
 
     TYPE: ClassVar[str] = "allocator_state"
     rev: int
@@ -621,13 +641,15 @@ class AllocatorState(Message):
     watchdog: bool
     rejected: int
     stale: int
+    sensor_conflict: bool = False
+    stream_epoch: int = 0
 
     def check(self) -> None:
         super().check()
         _rev("rev", self.rev)
         _range("peak_force_n", self.peak_force_n, 0.0, MAX_FORCE_N)
         _range("max_residual", self.max_residual, 0.0, 1e300)
-        _counters(self, "rejected", "stale")
+        _counters(self, "rejected", "stale", "stream_epoch")
 
 
 @dataclass(frozen=True, kw_only=True)
