@@ -147,3 +147,72 @@ def test_the_watchdog_does_not_restart_a_diverged_loop() -> None:
 def test_bad_parameters_are_refused(kw: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         policy(**kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# Interruptions: a new sensor stream (a restarted plant holds no drive), a conflict.
+
+
+def run_plant(p: ControlModePolicy, state: ControlModeState, revs: range,
+              in_force: dict[int, np.ndarray], *, conflict: range = range(0)
+              ) -> tuple[ControlModeState, list[str], list[np.ndarray]]:
+    """Close the loop on what the plant really applies: the command computed after rev r is
+    in force from r + 1 + delay (``in_force``, by revolution; none: zero drive)."""
+    delay = p.law.delay_revs
+    modes, errors = [], []
+    for rev in revs:
+        state = p.on_conflict(state, rev in conflict, rev)
+        e = D + G * in_force.get(rev, np.zeros(2))
+        state, mode, command = p.update(state, rev=rev, error_coeffs=e,
+                                        cost=float(np.sum(np.abs(e) ** 2)) / 2)
+        in_force[rev + 1 + delay] = command
+        modes.append(mode)
+        errors.append(e)
+    return state, modes, errors
+
+
+def converged_loop(p: ControlModePolicy) -> ControlModeState:
+    state, _, _ = run_plant(p, p.initial_state(G), range(60), {})
+    assert np.allclose(state.law.command, -D / G, rtol=1e-6)
+    return state
+
+
+def test_a_new_stream_gets_the_converged_command_without_adapting_on_the_zero_drive() -> None:
+    """The restarted plant applies nothing before revolution 2 (1 + delay) of its stream,
+    and rings in rev 2: the command is held through rev 2, then adapts; nothing diverges."""
+    p = policy(start_rev=5)  # a baseline at the very start only
+    state = p.hold(converged_loop(p), 0)
+    command = state.law.command
+    assert state.resume_rev == 3 and not state.diverged
+    state, modes, errors = run_plant(p, state, range(0, 40), {})
+    assert modes == ["adaptive"] * 40  # not off again before start_rev of the new stream
+    assert np.allclose(errors[2], 0, atol=1e-6) and np.allclose(errors[-1], 0, atol=1e-9)
+    assert not state.diverged and state.watch.rising_revs == 0
+    assert np.allclose(state.law.command, command)
+
+
+def test_without_the_hold_the_zero_drive_revolutions_wind_the_loop_up() -> None:
+    """The plausible bug: adapting on revolutions the drive never reached."""
+    p = policy()
+    _, _, errors = run_plant(p, converged_loop(p), range(0, 10), {})
+    assert np.abs(errors[4]).max() > 0.1 * np.abs(D).max()  # the excursion the hold avoids
+
+
+def test_the_hold_restarts_a_probe_and_leaves_a_diverged_loop_safe() -> None:
+    p = policy(divergence_revs=3)
+    diverged, _, _ = run(p, p.initial_state(-G), range(30))
+    assert diverged.diverged and p.hold(diverged, 0) is diverged
+
+
+def test_a_conflict_zeroes_the_command_and_resumes_where_it_was() -> None:
+    p = policy()
+    state = converged_loop(p)
+    command = state.law.command
+    in_force = {60: command, 61: command}
+    state, modes, errors = run_plant(p, state, range(60, 100), in_force,
+                                     conflict=range(65, 75))
+    assert modes[5:15] == ["safe"] * 10 and all(not np.any(in_force[r]) for r in range(67, 77))
+    assert modes[15:] == ["adaptive"] * 25
+    assert state.conflict is False and not state.diverged
+    assert np.allclose(state.law.command, command, rtol=1e-9)
+    assert np.allclose(errors[-1], 0, atol=1e-9)  # 77 on: the command again, no wind-up

@@ -366,6 +366,24 @@ def test_detector_catches_a_diverging_loop_and_safe_state_holds() -> None:
     assert not resumed.frozen
 
 
+
+def test_resume_takes_the_latest_command_as_in_force_and_keeps_the_path() -> None:
+    """After an interruption the latest command is sent again: every pending row is it, the
+    RLS makes no step across the gap (no last error), Ĝ and its covariance are kept."""
+    ctl = HarmonicController(orders=ORDERS, step_size=0.5, delay_revs=2, identify=True)
+    _, state = run_loop(ctl, G_TRUE * 1.2, 3)  # mid-way: the pending commands differ
+    resumed = ctl.resume(state)
+    assert all(np.array_equal(row, state.command) for row in resumed.pending)
+    assert resumed.last_error is None and np.array_equal(resumed.last_applied, state.command)
+    assert resumed.g_hat is state.g_hat and resumed.covariance is state.covariance
+    assert ctl.resume(ctl.safe(state)).frozen  # the safe state stays safe
+    # no error under the resent command: nothing to correct (the delay compensation no
+    # longer predicts the older commands' effect, which the interruption wiped out)
+    zero = np.zeros(len(ORDERS), dtype=complex)
+    np.testing.assert_array_equal(ctl.update(resumed, zero).command, state.command)
+    assert not np.allclose(ctl.update(state, zero).command, state.command)
+
+
 def test_converging_noisy_loop_raises_no_false_alarm() -> None:
     ctl = HarmonicController(orders=ORDERS, step_size=0.5)
     errors, _ = run_loop(ctl, G_TRUE, 300, noise=NOISE, seed=11)

@@ -16,6 +16,7 @@ from meshguard.common.transport.bus import (
     Inbox,
     Received,
     SampleInbox,
+    StreamInbox,
     serving_health,
 )
 from meshguard.common.wire import health, keys
@@ -127,6 +128,24 @@ def test_a_bus_answers_its_health_with_its_counters(make_bus: BusFactory) -> Non
     assert h.last_error_t_ns is not None
     assert _ask(make_bus, "allocator").seq == h.seq + 1
 
+
+
+def test_an_inbox_on_two_topics_is_counted_once(make_bus: BusFactory) -> None:
+    """The allocator takes commands and the clock's blocks in one inbox (in the order they
+    came): its rejects and restarts are counted once, not once per topic."""
+    bus = make_bus("allocator")
+    inbox = StreamInbox("allocator", 512)
+    bus.subscribe(keys.CONTROL_COMMAND, inbox)
+    bus.subscribe(keys.SENSOR_ACCEL, inbox)
+    bus.declare_alive()
+    assert inbox.decode(Received(keys.topic(RIG, keys.CONTROL_COMMAND), b"\xc1"),
+                        ControlCommand) is None
+    for epoch in (5, 6):
+        block = SampleBlock(rig=RIG, epoch=epoch, seq=0, first_index=0, fs_hz=5120.0,
+                            samples_per_rev=512, angle_rad=0.0, samples=np.zeros((3, 64)))
+        inbox.read(Received(keys.topic(RIG, keys.SENSOR_ACCEL), block.encode()))
+    c = _ask(make_bus, "allocator").counters
+    assert c["rejected/malformed"] == 1 and c["stream_restarts"] == 1
 
 def test_a_query_does_not_wait_for_the_service_loop(make_bus: BusFactory) -> None:
     """The health thread answers while the service's thread is blocked (here: never runs)."""

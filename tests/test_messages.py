@@ -54,6 +54,7 @@ from meshguard.common.wire.messages import (
     TfdFrame,
     WrongRig,
 )
+from meshguard.common.wire.stream_clock import StreamClock
 
 RIG = "rig-1"
 T_NS = 1_700_000_000_000_000_000
@@ -1132,6 +1133,27 @@ def test_a_sensor_restart_restarts_the_revolution_assembly() -> None:
     replayed = _revolution_blocks(A, range(0, 1))[0]  # an old block of the first run
     assert inbox.revolutions_of(replayed) == [] and inbox.rejects.counts["stale"] == 1
     assert inbox.restarts == 1
+
+
+def test_with_a_clock_per_stream_a_restart_loses_no_revolution_and_a_jump_none() -> None:
+    """The controller's inbox: the new stream becomes the clock after a revolution of it,
+    and that revolution is assembled from the blocks held meanwhile; a block jumped inside
+    its stream is rejected as clock_jump and assembles nothing."""
+    inbox = SampleInbox("test", samples_per_rev=512, clock=StreamClock(512))
+    done = [r.rev for item in _revolution_blocks(A, range(0, 3)) for r in
+            inbox.revolutions_of(item)]
+    jumped = SampleBlock(rig=RIG, epoch=A, seq=100, t_ns=T_NS, first_index=3 * 512 + 10**7,
+                         fs_hz=5120.0, samples_per_rev=512, angle_rad=0.0,
+                         samples=np.zeros((3, 512)))  # a whole revolution, far ahead
+    assert inbox.revolutions_of(_received(jumped)) == []
+    assert dict(inbox.rejects.counts) == {"clock_jump": 1}
+    done += [r.rev for item in _revolution_blocks(A, range(3, 4))[1:] for r in
+             inbox.revolutions_of(item)]  # (its seq 24 was taken by the forged one: stale)
+    new = [(r.rev, r.samples[0, 0]) for item in _revolution_blocks(B, range(0, 3)) for r in
+           inbox.revolutions_of(item)]
+    assert done == [0, 1, 2] and new == [(0, float(B)), (1, float(B)), (2, float(B))]
+    assert inbox.restarts == 1 and inbox.epoch == B
+
 
 
 

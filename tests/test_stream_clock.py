@@ -45,14 +45,14 @@ def test_the_first_block_starts_the_clock_and_its_track_moves_it() -> None:
 
 def test_a_restart_is_a_new_clock_after_one_revolution_of_the_new_stream() -> None:
     """The old stream stops at rev 209; the new epoch counts from 0: its clock is taken once
-    the old one has been silent for a revolution, and it never was a conflict."""
+    a revolution of it came after its first block, and it never was a conflict."""
     before, _ = run(blocks(A, 0, 8 * 210))
     state, readings = run(blocks(C, 0, 8 * 3), before)
     kinds = [r.kind for r in readings]
-    assert kinds[:7] == ["other_stream"] * 7 and kinds[7] == "new_track"
-    assert set(kinds[8:]) == {"on_track"}
-    assert all(r.rev == 209 and r.epoch == A for r in readings[:7])  # the old clock, held
-    assert (state.epoch, state.rev, state.tracks, state.other_blocks) == (C, 2, 2, 7)
+    assert kinds[:8] == ["other_stream"] * 8 and kinds[8] == "new_track"
+    assert set(kinds[9:]) == {"on_track"}
+    assert all(r.rev == 209 and r.epoch == A for r in readings[:8])  # the old clock, held
+    assert (state.epoch, state.rev, state.tracks, state.other_blocks) == (C, 2, 2, 8)
     assert not state.conflict and state.conflicts == 0
 
 
@@ -73,6 +73,16 @@ def test_a_forged_block_of_another_epoch_never_moves_the_clock() -> None:
     assert (state.epoch, state.rev, state.tracks, state.other_blocks) == (A, 14, 1, 1)
 
 
+@pytest.mark.parametrize("epoch", [A, C])
+def test_one_block_of_a_whole_revolution_or_more_is_not_a_stream(epoch: int) -> None:
+    """However many samples one block carries, it alone never becomes the clock."""
+    state, _ = run(blocks(A, 0, 40))
+    state, reading = CLOCK.on_block(state, epoch=epoch, first_index=10**7, n=4 * SPR)
+    assert reading.kind != "new_track" and state.epoch == A and state.rev == 4
+    state, reading = CLOCK.on_block(state, epoch=A, first_index=40 * B, n=B)
+    assert reading.kind == "on_track" and not state.conflict
+
+
 def test_small_losses_and_reordering_stay_on_the_track() -> None:
     order = [0, 1, 3, 2, 4, 9, 8, 25, 26]  # block 3 before 2; 5–7 and 10–24 lost (≤ 2 revs)
     state, readings = run([(A, k * B) for k in order])
@@ -88,8 +98,8 @@ def test_a_stream_that_resumes_further_on_after_an_outage_is_a_new_track() -> No
     clock jumps until a revolution of them came with the old position silent."""
     state, _ = run(blocks(A, 0, 80))
     state, readings = run(blocks(A, (10 + 30) * SPR, 16), state)
-    assert [r.kind for r in readings[:8]] == ["clock_jump"] * 7 + ["new_track"]
-    assert (state.epoch, state.rev, state.tracks, state.clock_jumps) == (A, 41, 2, 7)
+    assert [r.kind for r in readings[:9]] == ["clock_jump"] * 8 + ["new_track"]
+    assert (state.epoch, state.rev, state.tracks, state.clock_jumps) == (A, 41, 2, 8)
     assert not state.conflict
 
 
@@ -113,7 +123,7 @@ def test_a_conflict_starts_once_the_second_stream_has_run_a_revolution() -> None
     for epoch, first in interleave(blocks(A, 80 * B, 12), blocks(C, 0, 12)):
         state, _ = CLOCK.on_block(state, epoch=epoch, first_index=first, n=B)
         flags.append(state.conflict)
-    assert flags.index(True) == 2 * (SPR // B) - 1  # C's 8th block: one revolution of C
+    assert flags.index(True) == 2 * (SPR // B) + 1  # C's 9th block: a revolution after its 1st
 
 
 def test_when_the_current_stream_dies_in_a_conflict_the_other_becomes_the_clock() -> None:

@@ -5,7 +5,9 @@ error coefficients E_i and the cost of that revolution; it returns the new state
 command came from and the command C (N, complex per order, eq. 4.4), to apply from revolution
 ``i + 1 + delay_revs``. Modes:
 
-- ``off`` — zero command: the configured mode is ``off``, or ``i < start_rev``;
+- ``off`` — zero command: the configured mode is ``off``, or ``i < start_rev`` in the first
+  stream (a baseline without control; a restarted sensor node, counting from 0 again, does
+  not make the loop run ``off`` again);
 - ``fixed`` — the open-loop command of eq. 2.22 (``ΔF = αF cos Nθ``);
 - ``adaptive`` — :class:`~meshguard.common.control.harmonic_control.HarmonicController` (eqs
 4.3–4.5). The
@@ -18,7 +20,20 @@ whose
   measure the path; ``adaptive`` then starts from that estimate. A probe whose revolutions
   were lost starts over;
 - ``safe`` — latched once the detector trips (cost rising, or the command at the force
-  limit): zero command, adaptation frozen (:meth:`HarmonicController.safe`).
+  limit): zero command, adaptation frozen (:meth:`HarmonicController.safe`); and, without
+  latching, while two sensor streams are live at once (:meth:`ControlModePolicy.on_conflict`):
+  zero command, the adaptation kept for when one stream is left.
+
+Interruptions (:meth:`ControlModePolicy.hold`). A new sensor stream (a restarted sensor node:
+its revolutions count from 0 again, and it holds no drive) or the end of a conflict (the drive
+was zero) does not cost the adaptation: the converged command and the path estimate belong to
+the gear, so the latest command is sent again, addressed in the stream that now runs, and the
+adaptation resumes on the second revolution it is in force, ``2 + delay_revs`` revolutions on
+(:data:`RESUME_AFTER_REVS`): the revolutions before were measured without it, and in the first
+one under it the mesh rings, struck by the drive stepping on at its first sample (the
+oscillator of eq. 2.19; measured: 16 times the cost without control, once). Their errors are
+not adapted on, and the divergence watch starts afresh (their cost is no evidence of
+divergence).
 
 The allocator's watchdog (:meth:`ControlModePolicy.on_watchdog`): when it zeroes the drive,
 what the controller believes it applied is no longer what the gear gets, so the adaptation
@@ -40,6 +55,7 @@ from meshguard.common.control.path_probe import PathProbe, ProbeState
 from meshguard.common.wire.messages import Mode
 
 ConfiguredMode = Literal["off", "fixed", "adaptive"]
+RESUME_AFTER_REVS = 1  # revolutions under the resent command before adapting on it again
 
 
 @dataclass(frozen=True)
@@ -63,6 +79,13 @@ class ControlModeState:
     """The path estimate came from the probe (always False without one)."""
     probe_retries: int = 0
     """Probes started over (revolutions lost, or no estimate)."""
+    resume_rev: int | None = None
+    """Held after an interruption: the latest command is sent, unadapted, before this
+    revolution (None: not held)."""
+    conflict: bool = False
+    """Two sensor streams are live at once (zero command, mode ``safe``)."""
+    started: bool = False
+    """Revolution ``start_rev`` was reached (in any stream): the configured mode is in force."""
 
 
 @dataclass(frozen=True)
@@ -121,9 +144,9 @@ class ControlModePolicy:
     def mode_for(self, state: ControlModeState, rev: int) -> Mode:
         """The mode of the command computed after revolution ``rev`` (``adaptive`` may still
         become ``identify`` in :meth:`update`)."""
-        if state.diverged:
+        if state.diverged or state.conflict:
             return "safe"
-        if rev < self.start_rev:
+        if rev < self.start_rev and not state.started:
             return "off"
         return self.mode
 
@@ -152,10 +175,18 @@ class ControlModePolicy:
         ``safe`` and a zero command.
         """
         mode = self.mode_for(state, rev)
+        if not state.started and rev >= self.start_rev:
+            state = replace(state, started=True)
         if mode == "fixed":
             return state, mode, self.fixed_command_n
         if mode != "adaptive":
             return state, mode, np.zeros(len(self.law.orders), dtype=np.complex128)
+        if state.resume_rev is not None:
+            if rev < state.resume_rev:  # measured without the command: held, not adapted on
+                held: Mode = ("identify" if self.probe is not None and not state.identified
+                              else mode)
+                return state, held, state.law.command
+            state = replace(state, resume_rev=None)
         if self.probe is not None and not state.identified:
             state, probing = self._identify(self.probe, state, rev, error_coeffs)
             if probing is not None:
@@ -173,6 +204,29 @@ class ControlModePolicy:
             return (replace(state, law=law, detector=detector, watch=watch, diverged=True),
                     "safe", law.command)
         return replace(state, law=law, detector=detector, watch=watch), mode, law.command
+
+    def hold(self, state: ControlModeState, rev: int) -> ControlModeState:
+        """The drive was interrupted before revolution ``rev``, the next one to be updated
+        (module docstring, Interruptions): from the command after ``rev`` on the latest
+        command is sent again, and the adaptation resumes at ``rev + 1 + delay_revs +
+        RESUME_AFTER_REVS``. A
+        probe under way starts over; a diverged loop stays safe."""
+        if state.diverged:
+            return state
+        watch = state.watch if state.detector is None else state.detector.reset()
+        return replace(state, law=self.law.resume(state.law), watch=watch, probe=None,
+                       resume_rev=rev + 1 + self.law.delay_revs + RESUME_AFTER_REVS)
+
+    def on_conflict(self, state: ControlModeState, conflict: bool, rev: int
+                    ) -> ControlModeState:
+        """Whether two sensor streams are live at once, before revolution ``rev`` is updated:
+        while they are, the command is zero (``safe``) and the adaptation waits; when one is
+        left, it resumes as after any interruption (:meth:`hold`)."""
+        if conflict == state.conflict:
+            return state
+        if conflict:
+            return replace(state, conflict=True)
+        return self.hold(replace(state, conflict=False), rev)
 
     def on_watchdog(self, state: ControlModeState, watchdog: bool) -> ControlModeState:
         """The allocator reports whether its watchdog has zeroed the drive. On the report

@@ -366,6 +366,19 @@ class HarmonicController:
             frozen=False,
         )
 
+    def resume(self, state: HarmonicControllerState) -> HarmonicControllerState:
+        """The state of a loop whose drive was interrupted (the sensor node restarted, or the
+        drive was zeroed for a while) and whose latest command is sent again: that command is
+        taken to be in force (every pending row), the error history is dropped (so the RLS
+        makes no step across the interruption), Ĝ and its covariance are kept. The command
+        belongs to the gear, not to the interruption, so the loop carries on where it was. A
+        frozen (safe) state is returned unchanged."""
+        if state.frozen:
+            return state
+        latest = state.command
+        return replace(state, pending=np.tile(latest, (self.delay_revs + 1, 1)),
+                       last_error=None, last_applied=latest)
+
     def safe(self, state: HarmonicControllerState) -> HarmonicControllerState:
         """The safe state: all commands zero, adaptation frozen, Ĝ kept."""
         return self._zero_state(state.g_hat, frozen=True)

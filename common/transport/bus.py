@@ -20,7 +20,7 @@ import os
 import queue
 import threading
 import time
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -421,8 +421,11 @@ class SampleInbox(StreamInbox):
     Only the clock's track is assembled; when a new track becomes the clock (the sensor node
     restarted, its indices counting from 0 again, perhaps with other channels; or, with a
     clock that allows it, its stream resumed further on) the assembly starts afresh
-    (:func:`revolution.restart`) instead of ignoring the stream until it passes the old index;
-    a consumer that reads rows by name asks ``sensor/info`` again then.
+    (:func:`revolution.restart`) instead of ignoring the stream until it passes the old index,
+    from the new track's blocks that came before it was the clock (the last
+    ``handover_revs + 1`` revolutions of blocks off the clock are held for that), so that its
+    first revolution is not lost to the handover; a consumer that reads rows by name asks
+    ``sensor/info`` again then.
     """
 
     def __init__(self, service: str, samples_per_rev: int, maxsize: int = 4096, *,
@@ -431,6 +434,8 @@ class SampleInbox(StreamInbox):
         self.channels = channels  # rows a block must have (None: those of its stream)
         self.assembler = AssemblerState(samples_per_rev, channels or 1)
         self.epoch: int | None = None  # of the stream being assembled
+        self._off_clock: deque[SampleBlock] = deque()  # latest blocks that were not the clock
+        self._off_clock_limit = (self.clock.handover_revs + 1) * samples_per_rev  # samples
 
     @property
     def stream_channels(self) -> int:
@@ -472,11 +477,26 @@ class SampleInbox(StreamInbox):
         if reading.kind == "new_track":
             self.assembler = restart(self.assembler, channels=block.channels)
             self.epoch = block.epoch
-        elif reading.kind != "on_track":
+            return [rev for b in (*self._held_for(block), block) for rev in self._feed(b)]
+        if reading.kind != "on_track":
+            self._off_clock.append(block)
+            while sum(b.n for b in self._off_clock) > self._off_clock_limit:
+                self._off_clock.popleft()
             return []
-        elif block.channels != self.stream_channels:
+        if block.channels != self.stream_channels:
             self._reject_rows(block.channels)
             return []
+        return self._feed(block)
+
+    def _held_for(self, block: SampleBlock) -> list[SampleBlock]:
+        """The held blocks of the track that ``block`` made the clock (and no more held)."""
+        earliest = block.first_index - self._off_clock_limit
+        held = [b for b in self._off_clock if b.epoch == block.epoch
+                and b.channels == block.channels and earliest <= b.first_index < block.first_index]
+        self._off_clock.clear()
+        return sorted(held, key=lambda b: b.first_index)
+
+    def _feed(self, block: SampleBlock) -> list[Revolution]:
         self.last_block_samples = block.n
         return feed(self.assembler, block.first_index, block.angle_rad, block.samples)
 
@@ -569,8 +589,8 @@ class _Wiring:
 
     def _attach(self, inbox: Inbox | QueryInbox) -> None:
         inbox.wakeup = self.wakeup
-        if isinstance(inbox, Inbox):
-            self.health_source.inboxes.append(inbox)
+        if isinstance(inbox, Inbox) and inbox not in self.health_source.inboxes:
+            self.health_source.inboxes.append(inbox)  # once, if it takes several topics
 
     def _numbered(self, topic: str, sink: Sink) -> NumberedPublisher:
         pub = NumberedPublisher(sink, self.rig, self.epoch)

@@ -18,21 +18,23 @@ revolution is the highest ``first_index // samples_per_rev`` among its blocks.
   counted, never the clock. A block of another epoch is ``other_stream``. Either starts (or
   continues) a *candidate* track.
 - A candidate becomes the current track (``new_track``) once the current track has been
-  silent while ``handover_revs`` revolutions of the candidate's samples came in: a restarted
-  sensor node (a new epoch, indices from 0 again), or one stream that resumed further on after
-  an outage of the bus. So one block, however far its index, never moves the clock, and a
-  dead stream's clock never holds the live one back.
+  silent while ``handover_revs`` revolutions of the candidate's samples came in after its
+  first block: a restarted sensor node (a new epoch, indices from 0 again), or one stream that
+  resumed further on after an outage of the bus. So one block, however far its index and
+  however long, never moves the clock, and a dead stream's clock never holds the live one
+  back.
 
 Receive clock. Silence and liveness are measured in samples received, on all tracks together
 (:attr:`StreamClockState.tick`): no track's own index can be trusted to measure another's.
 
 Conflict. Two tracks are *live at once* when each has delivered at least ``handover_revs``
-revolutions of samples since it was last silent for ``window_revs`` revolutions (receive
-clock), the latest within those ``window_revs``, and each delivered a block after the other's
-run began (interleaved, so a restart — the old stream stops, the new one starts — is no
-conflict). :attr:`StreamClockState.conflict` says so: two sensor streams on one rig's
-``sensor/accel``, so that nobody can tell which one is the gear. It clears ``window_revs``
-revolutions after one of them falls silent.
+revolutions of samples after the first block of its run (a run ends when the track is silent
+for ``window_revs`` revolutions of the receive clock), the latest within those
+``window_revs``, and each delivered a block after the other's run began (interleaved, so a
+restart, where the old stream stops and the new one starts, is no conflict).
+:attr:`StreamClockState.conflict` says so: two sensor streams on one rig's ``sensor/accel``,
+so that nobody can tell which one is the gear. It clears ``window_revs`` revolutions after
+one of them falls silent.
 
 Examples
 --------
@@ -71,7 +73,8 @@ class Track:
     run_start: int
     """Receive clock before the first block of its current run (since its last silence)."""
     run: int
-    """Samples it delivered in its current run."""
+    """Samples it delivered in its current run after the run's first block (so that one
+    block, however long, is never a run)."""
 
 
 @dataclass(frozen=True)
@@ -175,10 +178,10 @@ class StreamClock:
         ended at receive clock ``tick``."""
         rev = first_index // self.samples_per_rev
         if track is None:
-            return Track(epoch, first_index + n, rev, tick, tick - n, n)
+            return Track(epoch, first_index + n, rev, tick, tick - n, 0)
         silent = tick - n - track.last_tick > self.window_revs * self.samples_per_rev
         return Track(epoch, max(track.next_index, first_index + n), max(track.rev, rev), tick,
-                     tick - n if silent else track.run_start, n if silent else track.run + n)
+                     tick - n if silent else track.run_start, 0 if silent else track.run + n)
 
     def _live(self, track: Track, tick: int) -> bool:
         spr = self.samples_per_rev

@@ -6,10 +6,15 @@ slew limits, checks the equilibrium residuals and publishes the drive and an
 :class:`~meshguard.common.wire.messages.AllocatorState` on ``control/state``.
 
 It also reads ``sensor/accel`` — the block headers only — as its clock: time is the sensor
-node's, so the watchdog counts the sensor node's revolutions, not wall time. When the sensor
-node has run ``watchdog_revs`` revolutions past the last one a valid command addressed, it
-ramps the drive to zero over the next revolution and then sends zero drives every revolution
-until commands return.
+node's, per stream (common/wire/stream_clock.py), so the watchdog counts the sensor node's
+revolutions, not wall time, and a restarted sensor node is a new clock with a watchdog of its
+own (common/control/watchdog.py); a block that jumps inside its stream is rejected as
+``clock_jump``. Drives are addressed in the stream the clock is (``stream_epoch``); a command
+addressed in another stream is refused (``stream``). When the sensor node has run
+``watchdog_revs`` revolutions past the last one a valid command addressed, it ramps the drive
+to zero over the next revolution and then sends zero drives every revolution until commands
+return. While two sensor streams are live at once (``sensor_conflict``) no one can tell which
+is the gear: every command is driven as zero (within the slew limit) until one is left.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from meshguard.common.config import Config
 from meshguard.common.control import allocation
 from meshguard.common.control.watchdog import CommandWatchdog, WatchdogState
 from meshguard.common.model import actuators
-from meshguard.common.transport.bus import Bus, Inbox, ZenohBus
+from meshguard.common.transport.bus import Bus, StreamInbox, ZenohBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
@@ -34,6 +39,7 @@ from meshguard.common.wire.messages import (
     ControlCommand,
     SampleBlock,
 )
+from meshguard.common.wire.stream_clock import ClockReading, StreamClock
 
 log = logging.getLogger("meshguard.allocator")
 WAIT_S = 1.0  # longest wait for a command or a block before looking again
@@ -48,31 +54,42 @@ class AllocatorNode:
         self.spr = g.samples_per_rev
         self.fs = g.fs_hz
         self.angle_origin = math.radians(g.initial_angle_deg)  # shaft angle of sample 0
-        self.commands = Inbox("allocator")
-        self.clock = Inbox("allocator-clock", maxsize=256)
+        # commands and the clock's blocks in one inbox: taken in the order they came
+        self.inbox = StreamInbox("allocator", self.spr, clock=StreamClock(self.spr))
         self.drive_pub = bus.publisher(keys.ACTUATOR_DRIVE, control=True)
         self.state_pub = bus.publisher(keys.CONTROL_STATE, control=True)
-        bus.subscribe(keys.CONTROL_COMMAND, self.commands)
-        bus.subscribe(keys.SENSOR_ACCEL, self.clock)
+        bus.subscribe(keys.CONTROL_COMMAND, self.inbox)
+        bus.subscribe(keys.SENSOR_ACCEL, self.inbox)
         bus.declare_alive()
         self.last_drive = np.zeros((3, self.spr))
         self.watchdog = CommandWatchdog(cfg.allocator.watchdog_revs)
         self.watch = WatchdogState()
         self.stale = 0
+        self.conflict = False  # logged when it changes
+        bus.add_counters(self.inbox.clock_counters)
 
     # -- commands ------------------------------------------------------------------------
     def on_command(self, cmd: ControlCommand) -> None:
-        if self.watchdog.is_stale(self.watch, cmd.apply_from_rev):
+        refusal = self.watchdog.refusal(self.watch, apply_from_rev=cmd.apply_from_rev,
+                                        stream_epoch=cmd.stream_epoch)
+        if refusal == "stale":
             self.stale += 1
-            self.commands.rejects.add("stale", f"command for rev {cmd.apply_from_rev} after a "
+            self.inbox.rejects.add("stale", f"command for rev {cmd.apply_from_rev} after a "
                                                f"drive for rev {self.watch.last_drive_rev}")
             return
+        if refusal == "stream":
+            self.inbox.rejects.add("stream", f"command for rev {cmd.apply_from_rev} of "
+                                                f"sensor stream {cmd.stream_epoch:x}; the "
+                                                f"clock is stream {self.watch.stream:x}")
+            return
         if max(cmd.orders) >= self.spr // 2:
-            self.commands.rejects.add("value", f"orders {cmd.orders} reach the Nyquist order")
+            self.inbox.rejects.add("value", f"orders {cmd.orders} reach the Nyquist order")
             return
         theta = self.angle_origin + 2 * np.pi * (cmd.apply_from_rev
                                                  + np.arange(self.spr) / self.spr)
-        delta_f = allocation.harmonic_waveform(cmd.w_n - 1j * cmd.v_n, cmd.orders, theta)
+        # two live sensor streams: no one knows which is the gear, so the drive goes to zero
+        coeffs = np.zeros(len(cmd.orders), complex) if self.conflict else cmd.w_n - 1j * cmd.v_n
+        delta_f = allocation.harmonic_waveform(coeffs, cmd.orders, theta)
         demand = allocation.actuator_forces(delta_f, theta, **self.geometry)
         a = self.cfg.allocator
         forces, clipped, info = allocation.apply_limits(
@@ -90,19 +107,33 @@ class AllocatorNode:
 
     def _publish(self, rev: int, forces: FloatArray, command_seq: int, *, clipped: bool,
                  watchdog: bool, residual: float = 0.0) -> None:
+        stream = self.watch.stream or 0
         self.drive_pub.send(ActuatorDrive, rev=rev, forces=forces, command_seq=command_seq,
-                            watchdog=watchdog, clipped=clipped)
+                            watchdog=watchdog, clipped=clipped, stream_epoch=stream)
         self.last_drive = forces
         self.state_pub.send(AllocatorState, rev=rev, peak_force_n=float(np.abs(forces).max()),
                             max_residual=residual, clipped=clipped, watchdog=watchdog,
-                            rejected=self.commands.rejects.total, stale=self.stale)
+                            rejected=self.inbox.rejects.total, stale=self.stale,
+                            sensor_conflict=self.conflict, stream_epoch=stream)
 
     # -- clock and watchdog ---------------------------------------------------------------
-    def on_block(self, block: SampleBlock) -> None:
-        self.spr = block.samples_per_rev
-        self.fs = block.fs_hz
+    def on_block(self, block: SampleBlock, reading: ClockReading) -> None:
+        conflict = self.inbox.clock_state.conflict
+        if conflict != self.conflict:
+            self.conflict = conflict
+            if conflict:
+                log.error("two sensor streams are live on %s at once: zero drive until one "
+                          "is left", keys.SENSOR_ACCEL)
+            else:
+                log.warning("one sensor stream is left (epoch %x): commands are driven again",
+                            reading.epoch)
+        if reading.kind not in ("on_track", "new_track"):
+            return
+        if reading.kind == "new_track" and self.watch.stream is not None:
+            self.last_drive = np.zeros((3, self.spr))  # a restarted node holds no drive
+        self.fs = block.fs_hz  # (its samples_per_rev is ours: the inbox rejects others)
         self.angle_origin = block.angle_rad - 2 * np.pi * block.first_index / self.spr
-        self.watch, action = self.watchdog.on_clock(self.watch, block.rev)
+        self.watch, action = self.watchdog.on_reading(self.watch, reading)
         if action is None:
             return
         if action.kind == "ramp":
@@ -117,16 +148,17 @@ class AllocatorNode:
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
             self.bus.wait(stop, WAIT_S)
-            for raw in self.commands.drain():
-                cmd = self.commands.decode(raw, ControlCommand)
+            for raw in self.inbox.drain():
+                if keys.parse(raw.key)[1] == keys.SENSOR_ACCEL:
+                    clocked = self.inbox.read(raw)
+                    if clocked is not None:
+                        self.on_block(*clocked)
+                    continue
+                cmd = self.inbox.decode(raw, ControlCommand)
                 if cmd is not None:
                     self.on_command(cmd)
-            for raw in self.clock.drain():
-                block = self.clock.decode(raw, SampleBlock)
-                if block is not None:
-                    self.on_block(block)
         log.info("allocator stopped: %d drives, %d rejected %s, %d stale", self.drive_pub.seq,
-                 self.commands.rejects.total, dict(self.commands.rejects.counts), self.stale)
+                 self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.stale)
 
 
 def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:

@@ -14,9 +14,17 @@ to
 revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
 eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``.
 
+Time is the sensor node's, per stream (common/wire/stream_clock.py): only the blocks of the
+stream that is the clock are assembled (a block that jumps inside its stream is rejected as
+``clock_jump``), and commands are addressed in that stream (``stream_epoch``). A new stream (a
+restarted sensor node) keeps the adaptation: the latest command is sent again in the new
+stream and adaptation resumes once it is in force (``ControlModePolicy.hold``). While two
+streams are live at once the command is zero and ``control/state`` says ``sensor_conflict``
+(``ControlModePolicy.on_conflict``) until one is left.
+
 It also listens to the allocator's state on ``control/state``: when the allocator's watchdog
-has zeroed the drive (commands came too late), the adaptation restarts from a zero command
-instead of winding up against a drive that is not applied.
+has zeroed the drive of the stream that runs (commands came too late), the adaptation restarts
+from a zero command instead of winding up against a drive that is not applied.
 
 At start-up, until a sample block arrives (a lockstep plant waits for drives before it
 publishes), it sends zero commands for the first ``1 + delay_revs`` revolutions every
@@ -52,6 +60,7 @@ from meshguard.common.wire.messages import (
     bounded_force,
 )
 from meshguard.common.wire.sensor_layout import LayoutError, error_rows
+from meshguard.common.wire.stream_clock import StreamClock
 from meshguard.services.sensor_stream import ask_layout
 
 log = logging.getLogger("meshguard.controller")
@@ -92,9 +101,10 @@ class ControllerNode:
         self.policy = fusion
         self.control = fusion.initial_state(self.fusion[1])
         self.rows: tuple[int, ...] | None = (0, 1, 2)  # of the error; None: no error signal
-        self.stream: int | None = None  # epoch of the stream self.rows was chosen for
+        self.track = 0  # of the clock, that self.rows was chosen for (0: none yet)
         self.blind = 0  # revolutions with no error signal (zero commands)
-        self.inbox = SampleInbox("controller", self.spr, channels=None)
+        self.inbox = SampleInbox("controller", self.spr, channels=None,
+                                 clock=StreamClock(self.spr))
         self.allocator = Inbox("controller-allocator", maxsize=256)
         self.cmd_pub = bus.publisher(keys.CONTROL_COMMAND, control=True)
         self.state_pub = bus.publisher(keys.CONTROL_STATE, control=True)
@@ -104,21 +114,26 @@ class ControllerNode:
         bus.add_counters(lambda: {"late_commands": self.late, "blind_revolutions": self.blind,
                                   "watchdog_restarts": self.control.restarts,
                                   "probe_retries": self.control.probe_retries})
+        bus.add_counters(self.inbox.clock_counters)
         bus.declare_alive()
 
     def on_allocator(self, s: AllocatorState) -> None:
-        """The allocator's watchdog state (``ControlModePolicy.on_watchdog``)."""
+        """The allocator's watchdog state (``ControlModePolicy.on_watchdog``), unless it is
+        about another stream's revolutions."""
+        if s.stream_epoch and s.stream_epoch != self.inbox.epoch:
+            return
         before = self.control.restarts
         self.control = self.policy.on_watchdog(self.control, s.watchdog)
         if self.control.restarts > before:
             log.warning("rev %d: the allocator's watchdog zeroed the drive; restarting the "
                         "adaptation from zero", s.rev)
 
-    def on_new_stream(self) -> None:
-        """Choose the error's rows for the stream that just started (and the policy: the
-        gear model's path for the fusion, probe and identification for a channel); the
-        adaptation starts afresh when the choice changes."""
-        self.stream = self.inbox.epoch
+    def on_new_stream(self, rev: int) -> None:
+        """Choose the error's rows for the stream that just started, whose first revolution
+        is ``rev`` (and the policy: the gear model's path for the fusion, probe and
+        identification for a channel); the adaptation starts afresh when the choice changes,
+        and otherwise carries on from where it was (``ControlModePolicy.hold``)."""
+        first, self.track = self.track == 0, self.inbox.clock_state.tracks
         layout = ask_layout(self.bus, self.inbox.stream_channels, log)
         try:
             rows = None if layout is None else error_rows(
@@ -136,6 +151,10 @@ class ControllerNode:
                          "then identified)", layout.names[rows[0]],
                          self.cfg.controller.probe_force_n)
             self.policy, self.control = policy, policy.initial_state(g_start)
+        elif not first:
+            self.control = self.policy.hold(self.control, rev)
+            log.info("a new sensor stream from rev %d: its latest command is sent again, "
+                     "adaptation resumes at rev %s", rev, self.control.resume_rev)
         self.rows = rows
 
     def error_of(self, r: Revolution) -> np.ndarray:
@@ -148,15 +167,28 @@ class ControllerNode:
             r.samples[list(self.rows)], sensor_radius_m=g.sensor_radius_m,
             pitch_radius_m=g.pitch_radius_m, pressure_angle_deg=g.pressure_angle_deg)
 
+    def on_conflict(self, rev: int) -> None:
+        """Whether two sensor streams are live at once (``ControlModePolicy.on_conflict``)."""
+        conflict = self.inbox.clock_state.conflict
+        if conflict != self.control.conflict:
+            if conflict:
+                log.error("rev %d: two sensor streams are live on %s at once: zero commands "
+                          "until one is left", rev, keys.SENSOR_ACCEL)
+            else:
+                log.warning("rev %d: one sensor stream is left; the adaptation resumes", rev)
+        self.control = self.policy.on_conflict(self.control, conflict, rev)
+
     def on_revolution(self, r: Revolution) -> None:
-        if self.inbox.epoch != self.stream:
-            self.on_new_stream()
+        if self.inbox.clock_state.tracks != self.track:
+            self.on_new_stream(r.rev)
+        self.on_conflict(r.rev)
         apply_from = r.rev + 1 + self.cfg.controller.delay_revs
+        stream = self.inbox.epoch or 0
         if self.rows is None:
             self.blind += 1
             zeros = np.zeros(len(self.orders))
             self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
-                              w_n=zeros, v_n=zeros, mode="off")
+                              w_n=zeros, v_n=zeros, mode="off", stream_epoch=stream)
             return
         error = self.error_of(r)
         coeffs = hc.revolution_coefficients(error, self.orders, spr=self.spr,
@@ -173,7 +205,8 @@ class ControllerNode:
             # samples of revolution apply_from are already waiting: the command is late
             self.late += 1
         self.cmd_pub.send(ControlCommand, apply_from_rev=apply_from, orders=self.orders,
-                          w_n=command.real.copy(), v_n=-command.imag, mode=mode)
+                          w_n=command.real.copy(), v_n=-command.imag, mode=mode,
+                          stream_epoch=stream)
         g_hat = self.control.law.g_hat
         self.state_pub.send(
             ControllerState, rev=r.rev, mode=mode, cost=cost, orders=self.orders,
@@ -182,7 +215,8 @@ class ControllerNode:
             late=self.late, rejected=self.inbox.rejects.total,
             gaps=self.inbox.lost,
             clipped=bool(self.control.watch.limited_revs > 0),
-            watchdog=self.control.watchdog, diverged=self.control.diverged)
+            watchdog=self.control.watchdog, diverged=self.control.diverged,
+            sensor_conflict=self.control.conflict, stream_epoch=stream)
 
     def hello(self, stop: threading.Event) -> None:
         """Until the first sample block arrives, send zero commands for the first
