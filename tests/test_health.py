@@ -131,8 +131,8 @@ def test_a_bus_answers_its_health_with_its_counters(make_bus: BusFactory) -> Non
 
 
 def test_an_inbox_on_two_topics_is_counted_once(make_bus: BusFactory) -> None:
-    """The allocator takes commands and the clock's blocks in one inbox (in the order they
-    came): its rejects and restarts are counted once, not once per topic."""
+    """One inbox may take several topics (say, commands and the sensor stream, to read them
+    in the order they came): its rejects and restarts are counted once, not once a topic."""
     bus = make_bus("allocator")
     inbox = StreamInbox("allocator", 512)
     bus.subscribe(keys.CONTROL_COMMAND, inbox)

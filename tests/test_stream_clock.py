@@ -127,12 +127,25 @@ def test_a_conflict_starts_once_the_second_stream_has_run_a_revolution() -> None
 
 
 def test_when_the_current_stream_dies_in_a_conflict_the_other_becomes_the_clock() -> None:
+    """Once the conflict has cleared (A silent for more than the window, 4 revolutions of C's
+    samples: A's last block came before C's last one, so at C's 32nd block), at the next."""
     state, _ = run(interleave(blocks(A, 0, 40), blocks(C, 0, 40)))
     assert state.conflict and state.epoch == A
     state, readings = run(blocks(C, 40 * B, 60), state)
-    # A's last block came before C's last one: A is a revolution silent at C's 7th block on
-    assert [r.kind for r in readings].index("new_track") == 6 and state.epoch == C
-    assert not state.conflict and state.tracks == 2
+    assert [r.kind for r in readings].index("new_track") == 4 * SPR // B
+    assert state.epoch == C and not state.conflict and state.tracks == 2
+
+
+def test_in_a_conflict_a_stall_of_the_current_stream_is_no_handover() -> None:
+    """The second stream's backlog of a revolution comes while the current one stalls: the
+    clock stays (it would flap between the two otherwise)."""
+    state, _ = run(blocks(A, 0, 80))
+    state, _ = run(interleave(blocks(A, 80 * B, 20), blocks(C, 80 * B, 20)), state)
+    assert state.conflict
+    state, readings = run(blocks(C, 100 * B, 12), state)  # A stalls for 1.5 revolutions
+    state, more = run(interleave(blocks(A, 100 * B, 8), blocks(C, 112 * B, 8)), state)
+    assert {r.kind for r in readings + more} == {"other_stream", "on_track"}
+    assert state.epoch == A and state.tracks == 1 and state.conflict
 
 
 def test_huge_indices_and_epochs() -> None:

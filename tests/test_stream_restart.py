@@ -8,6 +8,7 @@ identity (which the router's access control lets put ``sensor/accel``)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
 import statistics
@@ -290,10 +291,12 @@ def test_two_live_streams_mean_zero_drive_until_one_is_left(
                   >= conflict_rev + 30)
         sent = mirror.sent
     stopped_rev = loop.controller[-1].rev
-    loop.wait("control again", lambda r: r.controller[-1].rev >= stopped_rev + 30)
+    loop.wait("control again", lambda r: r.controller[-1].rev >= stopped_rev + 40)
     states = [s for s in loop.controller if s.rev > CONVERGED_REVS]
     revs = [s.rev for s in states]
-    assert revs == list(range(revs[0], revs[0] + len(revs)))  # a state every revolution
+    # control/state went on through it (a revolution may be lost: the stream is DROP)
+    assert max(b - a for a, b in itertools.pairwise(revs)) <= 2
+    assert len(revs) >= 0.9 * (revs[-1] - revs[0] + 1)
     during = [s for s in states if conflict_rev <= s.rev <= stopped_rev]
     assert all(s.sensor_conflict and s.mode == "safe" and not s.diverged for s in during)
     assert all(not np.any(s.command_w) and not np.any(s.command_v) for s in during)

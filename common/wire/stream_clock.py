@@ -22,7 +22,9 @@ revolution is the highest ``first_index // samples_per_rev`` among its blocks.
   first block: a restarted sensor node (a new epoch, indices from 0 again), or one stream that
   resumed further on after an outage of the bus. So one block, however far its index and
   however long, never moves the clock, and a dead stream's clock never holds the live one
-  back.
+  back. During a conflict (below) the clock stays where it is: a stall of the current
+  stream while the other's backlog comes is no handover; once the conflict has cleared
+  (the current stream silent for ``window_revs``), the other takes over.
 
 Receive clock. Silence and liveness are measured in samples received, on all tracks together
 (:attr:`StreamClockState.tick`): no track's own index can be trusted to measure another's.
@@ -212,7 +214,8 @@ class StreamClock:
         candidate = self._extend(found, epoch, first_index, n, tick)
         others = tuple(c for c in state.candidates if c is not found)
         handover = self.handover_revs * self.samples_per_rev
-        if tick - current.last_tick >= handover and candidate.run >= handover:
+        if (tick - current.last_tick >= handover and candidate.run >= handover
+                and not state.conflict):
             state = replace(state, tracks=state.tracks + 1)
             return (self._judged(state, candidate, (*others, current)[-MAX_CANDIDATES:], tick),
                     ClockReading("new_track", epoch, candidate.rev))

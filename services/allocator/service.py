@@ -31,7 +31,7 @@ from meshguard.common.config import Config
 from meshguard.common.control import allocation
 from meshguard.common.control.watchdog import CommandWatchdog, WatchdogState
 from meshguard.common.model import actuators
-from meshguard.common.transport.bus import Bus, StreamInbox, ZenohBus
+from meshguard.common.transport.bus import Bus, Inbox, StreamInbox, ZenohBus
 from meshguard.common.wire import keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
@@ -54,19 +54,20 @@ class AllocatorNode:
         self.spr = g.samples_per_rev
         self.fs = g.fs_hz
         self.angle_origin = math.radians(g.initial_angle_deg)  # shaft angle of sample 0
-        # commands and the clock's blocks in one inbox: taken in the order they came
-        self.inbox = StreamInbox("allocator", self.spr, clock=StreamClock(self.spr))
+        self.commands = Inbox("allocator")
+        self.clock = StreamInbox("allocator-clock", self.spr, maxsize=256,
+                                 clock=StreamClock(self.spr))
         self.drive_pub = bus.publisher(keys.ACTUATOR_DRIVE, control=True)
         self.state_pub = bus.publisher(keys.CONTROL_STATE, control=True)
-        bus.subscribe(keys.CONTROL_COMMAND, self.inbox)
-        bus.subscribe(keys.SENSOR_ACCEL, self.inbox)
+        bus.subscribe(keys.CONTROL_COMMAND, self.commands)
+        bus.subscribe(keys.SENSOR_ACCEL, self.clock)
         bus.declare_alive()
         self.last_drive = np.zeros((3, self.spr))
         self.watchdog = CommandWatchdog(cfg.allocator.watchdog_revs)
         self.watch = WatchdogState()
         self.stale = 0
         self.conflict = False  # logged when it changes
-        bus.add_counters(self.inbox.clock_counters)
+        bus.add_counters(self.clock.clock_counters)
 
     # -- commands ------------------------------------------------------------------------
     def on_command(self, cmd: ControlCommand) -> None:
@@ -74,16 +75,16 @@ class AllocatorNode:
                                         stream_epoch=cmd.stream_epoch)
         if refusal == "stale":
             self.stale += 1
-            self.inbox.rejects.add("stale", f"command for rev {cmd.apply_from_rev} after a "
+            self.commands.rejects.add("stale", f"command for rev {cmd.apply_from_rev} after a "
                                                f"drive for rev {self.watch.last_drive_rev}")
             return
         if refusal == "stream":
-            self.inbox.rejects.add("stream", f"command for rev {cmd.apply_from_rev} of "
+            self.commands.rejects.add("stream", f"command for rev {cmd.apply_from_rev} of "
                                                 f"sensor stream {cmd.stream_epoch:x}; the "
                                                 f"clock is stream {self.watch.stream:x}")
             return
         if max(cmd.orders) >= self.spr // 2:
-            self.inbox.rejects.add("value", f"orders {cmd.orders} reach the Nyquist order")
+            self.commands.rejects.add("value", f"orders {cmd.orders} reach the Nyquist order")
             return
         theta = self.angle_origin + 2 * np.pi * (cmd.apply_from_rev
                                                  + np.arange(self.spr) / self.spr)
@@ -113,12 +114,12 @@ class AllocatorNode:
         self.last_drive = forces
         self.state_pub.send(AllocatorState, rev=rev, peak_force_n=float(np.abs(forces).max()),
                             max_residual=residual, clipped=clipped, watchdog=watchdog,
-                            rejected=self.inbox.rejects.total, stale=self.stale,
+                            rejected=self.commands.rejects.total, stale=self.stale,
                             sensor_conflict=self.conflict, stream_epoch=stream)
 
     # -- clock and watchdog ---------------------------------------------------------------
     def on_block(self, block: SampleBlock, reading: ClockReading) -> None:
-        conflict = self.inbox.clock_state.conflict
+        conflict = self.clock.clock_state.conflict
         if conflict != self.conflict:
             self.conflict = conflict
             if conflict:
@@ -145,20 +146,26 @@ class AllocatorNode:
             forces = np.zeros((3, self.spr))
         self._publish(action.rev, forces, -1, clipped=False, watchdog=True)
 
+    def read_clock(self) -> None:
+        """Take the blocks waiting for the clock."""
+        for raw in self.clock.drain():
+            clocked = self.clock.read(raw)
+            if clocked is not None:
+                self.on_block(*clocked)
+
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
             self.bus.wait(stop, WAIT_S)
-            for raw in self.inbox.drain():
-                if keys.parse(raw.key)[1] == keys.SENSOR_ACCEL:
-                    clocked = self.inbox.read(raw)
-                    if clocked is not None:
-                        self.on_block(*clocked)
+            for raw in self.commands.drain():
+                cmd = self.commands.decode(raw, ControlCommand)
+                if cmd is None:
                     continue
-                cmd = self.inbox.decode(raw, ControlCommand)
-                if cmd is not None:
-                    self.on_command(cmd)
+                if cmd.stream_epoch and cmd.stream_epoch != self.watch.stream:
+                    self.read_clock()  # it may name a new stream whose blocks wait there
+                self.on_command(cmd)
+            self.read_clock()
         log.info("allocator stopped: %d drives, %d rejected %s, %d stale", self.drive_pub.seq,
-                 self.inbox.rejects.total, dict(self.inbox.rejects.counts), self.stale)
+                 self.commands.rejects.total, dict(self.commands.rejects.counts), self.stale)
 
 
 def run(cfg: Config, stop: threading.Event, credentials: Path) -> int:
