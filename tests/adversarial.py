@@ -16,6 +16,7 @@ real publisher's.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, TypeVar
@@ -209,8 +210,8 @@ def _mutation(kind: str, cls: type[Message], obj: dict[str, Any], pick: Chooser,
         return "type", pick.choice(["", "sample_blocks", "alert", "health", "x" * 300])
     if kind == "bad_version":
         return "v", pick.choice([0, 1, 3, "2", 2.0, True, None])
-    if kind == "missing_field":
-        required = [k for k in fields if k not in ("watchdog", "clipped")]
+    if kind == "missing_field":  # one the wire requires: no default (t_ns and epoch too)
+        required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
         return pick.choice(required), _DROP
     if kind == "extra_field":
         return pick.choice(["extra", "V", "samples2", "ack"]), pick.integer(-5, 5)
