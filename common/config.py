@@ -132,6 +132,9 @@ class ControllerConfig:
     path_phase_error_deg: float = _num(0.0, -180.0, 180.0, "deliberate error of the initial "
                                        "secondary-path estimate (robustness tests)")
     divergence_revs: int = _num(5, 2, 1000, "rising-cost revolutions that mean divergence")
+    recover_revs: int = _num(100, 0, 10**6, "clean revolutions in the safe state before it "
+                             "is left (doubling after each recovery; 0: it latches)")
+    max_recoveries: int = _num(3, 0, 1000, "times the safe state is left before it latches")
     error_channel: str = field(default="", metadata={
         "doc": "sensor channel to cancel when the stream has no three tangential sensors to "
                "fuse (its secondary path is then measured: probe, identification)"})

@@ -3,11 +3,14 @@ synthetic per-order plant E = D + G·C_applied, without a bus."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
 from meshguard.common.control import harmonic_control as hc
 from meshguard.common.control.control_mode import ControlModePolicy, ControlModeState
+from meshguard.common.control.path_probe import PathProbe
 
 ORDERS = (16, 32)
 G = np.array([0.08 * np.exp(-0.4j), 0.05 * np.exp(0.9j)])  # error per N
@@ -154,15 +157,15 @@ def test_bad_parameters_are_refused(kw: dict[str, object], match: str) -> None:
 
 
 def run_plant(p: ControlModePolicy, state: ControlModeState, revs: range,
-              in_force: dict[int, np.ndarray], *, conflict: range = range(0)
-              ) -> tuple[ControlModeState, list[str], list[np.ndarray]]:
+              in_force: dict[int, np.ndarray], *, conflict: range = range(0),
+              path: np.ndarray = G) -> tuple[ControlModeState, list[str], list[np.ndarray]]:
     """Close the loop on what the plant really applies: the command computed after rev r is
     in force from r + 1 + delay (``in_force``, by revolution; none: zero drive)."""
     delay = p.law.delay_revs
     modes, errors = [], []
     for rev in revs:
         state = p.on_conflict(state, rev in conflict, rev)
-        e = D + G * in_force.get(rev, np.zeros(2))
+        e = D + path * in_force.get(rev, np.zeros(2))
         state, mode, command = p.update(state, rev=rev, error_coeffs=e,
                                         cost=float(np.sum(np.abs(e) ** 2)) / 2)
         in_force[rev + 1 + delay] = command
@@ -216,3 +219,55 @@ def test_a_conflict_zeroes_the_command_and_resumes_where_it_was() -> None:
     assert state.conflict is False and not state.diverged
     assert np.allclose(state.law.command, command, rtol=1e-9)
     assert np.allclose(errors[-1], 0, atol=1e-9)  # 77 on: the command again, no wind-up
+
+
+# ---------------------------------------------------------------------------------------------
+# Recovery from divergence: leaving safe once the cause is gone, with back-off, then latching.
+
+
+def test_the_safe_state_is_left_once_the_demand_fits_the_actuators_again() -> None:
+    """A load beyond the actuators (the cancelling command needs more than the limit) trips
+    the force-limit detector; while it lasts no revolution is clean; once it is gone,
+    recover_revs clean revolutions later the loop adapts again and converges."""
+    limit = float(np.sum(np.abs(D / G))) * 1.5  # twice D needs 1.33 times it, D 0.67
+    p = policy(force_limit_n=limit, recover_revs=10)
+    state, modes, _ = run(p, p.initial_state(G), range(60), disturbance=2 * D)
+    assert state.diverged and state.watch.reason == "force limit" and modes[-1] == "safe"
+    assert state.clean_revs == 0 and state.recoveries == 0  # the cause is still there
+    state, modes, commands = run(p, state, range(60, 120))  # the load is back to normal
+    back = modes.index("adaptive")  # the 10th clean revolution (60–69) is adapted on
+    assert back == 9 and state.recoveries == 1 and not state.diverged
+    assert set(modes[:back]) == {"safe"} and set(modes[back:]) == {"adaptive"}
+    assert np.allclose(commands[-1], -D / G, rtol=1e-4)
+
+
+def test_a_loop_that_diverges_again_waits_twice_as_long_and_latches_at_last() -> None:
+    """Ĝ 180° off (a wrong path, no probe to measure it): every recovery diverges again; the
+    clean revolutions asked for double, and after max_recoveries the safe state latches."""
+    p = policy(divergence_revs=3, recover_revs=5, max_recoveries=2)
+    state, modes, _ = run(p, p.initial_state(-G), range(200))
+    runs = [len(list(g)) for k, g in itertools.groupby(modes) if k == "safe"]
+    assert len(runs) == 3 and state.recoveries == 2 and state.diverged
+    assert runs[0] >= 5 and runs[1] >= 10 and modes[-1] == "safe"  # 5, then 10, then never
+    assert p.clean_revs_needed(state) is None
+
+
+def test_recover_revs_0_latches_as_before() -> None:
+    p = policy(divergence_revs=3)
+    state, modes, _ = run(p, p.initial_state(-G), range(200))
+    assert modes[-1] == "safe" and state.recoveries == 0 and p.clean_revs_needed(state) is None
+
+
+def test_with_a_probe_the_path_is_measured_again_on_leaving_safe() -> None:
+    """The gear's path turned (its phase by 180°, say a sensor remounted) and the law does not
+    track it (no recursive identification): the loop diverges; on leaving safe the probe
+    measures the path again and the loop converges on it."""
+    probe = PathProbe(len(ORDERS), amplitude_n=5.0, hold_revs=2)
+    p = policy(divergence_revs=3, recover_revs=5, probe=probe)
+    in_force: dict[int, np.ndarray] = {}
+    state, _, _ = run_plant(p, p.initial_state(np.ones(2)), range(80), in_force)
+    assert state.identified and not state.diverged
+    state, modes, _ = run_plant(p, state, range(80, 300), in_force, path=-G)
+    assert state.recoveries >= 1 and "identify" in modes[modes.index("safe"):]
+    assert not state.diverged and modes[-1] == "adaptive"
+    assert np.allclose(state.law.g_hat, -G, rtol=0.05)

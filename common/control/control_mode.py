@@ -19,10 +19,23 @@ whose
   secondary path no model gives): before the first adaptive revolution the probe's commands
   measure the path; ``adaptive`` then starts from that estimate. A probe whose revolutions
   were lost starts over;
-- ``safe`` — latched once the detector trips (cost rising, or the command at the force
-  limit): zero command, adaptation frozen (:meth:`HarmonicController.safe`); and, without
-  latching, while two sensor streams are live at once (:meth:`ControlModePolicy.on_conflict`):
-  zero command, the adaptation kept for when one stream is left.
+- ``safe`` — once the detector trips (cost rising, or the command at the force limit): zero
+  command, adaptation frozen (:meth:`HarmonicController.safe`), until the cause is gone
+  (Recovery, below); and while two sensor streams are live at once
+  (:meth:`ControlModePolicy.on_conflict`): zero command, the adaptation kept for when one
+  stream is left.
+
+Recovery from divergence. In ``safe`` every revolution is judged *clean* when nothing that
+tripped the detector is seen in it: its cost does not rise over the previous one (by the
+detector's ``rise_ratio``, above its floor) and the command that would cancel it,
+``C = −E/Ĝ`` per order (the drive is zero, so ``E`` is the disturbance), needs less than
+:data:`RECOVERY_FORCE_MARGIN` of the force limit. After ``recover_revs`` consecutive clean
+revolutions the loop leaves ``safe``: the adaptation starts again from a zero command with the
+path estimate kept, or, with a probe, from a path measured again (a wrong estimate is what
+makes a loop's cost rise). Each further divergence doubles the clean revolutions asked for
+(``recover_revs · 2^k`` after the k-th recovery); after ``max_recoveries`` recoveries the
+safe state latches (until the controller is restarted). ``recover_revs = 0``: it always
+latches.
 
 Interruptions (:meth:`ControlModePolicy.hold`). A new sensor stream (a restarted sensor node:
 its revolutions count from 0 again, and it holds no drive) or the end of a conflict (the drive
@@ -56,6 +69,7 @@ from meshguard.common.wire.messages import Mode
 
 ConfiguredMode = Literal["off", "fixed", "adaptive"]
 RESUME_AFTER_REVS = 1  # revolutions under the resent command before adapting on it again
+RECOVERY_FORCE_MARGIN = 0.8  # a clean revolution's cancelling command: below this × the limit
 
 
 @dataclass(frozen=True)
@@ -68,7 +82,7 @@ class ControlModeState:
     """Armed on the first adaptive revolution (None before)."""
     watch: hc.DivergenceState = field(default_factory=hc.DivergenceState)
     diverged: bool = False
-    """Latched: the loop diverged and is in the safe state."""
+    """The loop diverged and is in the safe state (until it recovers: module docstring)."""
     watchdog: bool = False
     """The allocator's watchdog had zeroed the drive at its last report."""
     restarts: int = 0
@@ -86,6 +100,12 @@ class ControlModeState:
     """Two sensor streams are live at once (zero command, mode ``safe``)."""
     started: bool = False
     """Revolution ``start_rev`` was reached (in any stream): the configured mode is in force."""
+    clean_revs: int = 0
+    """Consecutive clean revolutions in the safe state (Recovery)."""
+    safe_cost: float | None = None
+    """The previous safe revolution's cost (m²/s⁴)."""
+    recoveries: int = 0
+    """Times the loop left the safe state."""
 
 
 @dataclass(frozen=True)
@@ -110,8 +130,12 @@ class ControlModePolicy:
     cost_floor_ratio : float
         The detector's cost floor over the first adaptive revolution's cost.
     probe : PathProbe or None
-        Measure the secondary path before adapting (``identify``); None: the path estimate
-        given to :meth:`initial_state` is trusted.
+        Measure the secondary path before adapting (``identify``), and again on leaving the
+        safe state; None: the path estimate given to :meth:`initial_state` is trusted.
+    recover_revs : int
+        Clean revolutions in the safe state before it is left (Recovery); 0: it latches.
+    max_recoveries : int
+        Times the safe state may be left before it latches.
     """
 
     law: hc.HarmonicController
@@ -122,6 +146,8 @@ class ControlModePolicy:
     divergence_revs: int = 5
     cost_floor_ratio: float = 2.0
     probe: PathProbe | None = None
+    recover_revs: int = 0
+    max_recoveries: int = 3
 
     def __post_init__(self) -> None:
         if self.mode not in ("off", "fixed", "adaptive"):
@@ -136,6 +162,10 @@ class ControlModePolicy:
         if not self.cost_floor_ratio >= 0:
             raise ValueError(f"Parameter cost_floor_ratio={self.cost_floor_ratio!r} is not "
                              f">= 0!")
+        for name in ("recover_revs", "max_recoveries"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"Parameter {name}={value!r} is not an int >= 0!")
 
     def initial_state(self, g_hat: ArrayLike) -> ControlModeState:
         """Zero command, path estimate ``g_hat`` ((n_orders,) complex, non-zero)."""
@@ -174,6 +204,8 @@ class ControlModePolicy:
         cost (eq. 4.1, m²/s⁴). The revolution on which the detector trips already returns
         ``safe`` and a zero command.
         """
+        if state.diverged:
+            state = self._judge_safe(state, error_coeffs, cost)
         mode = self.mode_for(state, rev)
         if not state.started and rev >= self.start_rev:
             state = replace(state, started=True)
@@ -204,6 +236,33 @@ class ControlModePolicy:
             return (replace(state, law=law, detector=detector, watch=watch, diverged=True),
                     "safe", law.command)
         return replace(state, law=law, detector=detector, watch=watch), mode, law.command
+
+    def clean_revs_needed(self, state: ControlModeState) -> int | None:
+        """Clean revolutions the safe state asks for before it is left (Recovery); None: it
+        latches."""
+        if not self.recover_revs or state.recoveries >= self.max_recoveries:
+            return None
+        return self.recover_revs * 2**state.recoveries
+
+    def _judge_safe(self, state: ControlModeState, error_coeffs: ArrayLike, cost: float
+                    ) -> ControlModeState:
+        """One revolution in the safe state after divergence: counted clean or not, and the
+        state it leaves to once enough were clean (module docstring, Recovery)."""
+        needed = self.clean_revs_needed(state)
+        if needed is None or state.detector is None:
+            return state
+        detector = state.detector
+        rising = (state.safe_cost is not None and cost > detector.cost_floor
+                  and cost > detector.rise_ratio * state.safe_cost)
+        demand = float(np.sum(np.abs(np.asarray(error_coeffs) / state.law.g_hat)))
+        clean = not rising and demand < RECOVERY_FORCE_MARGIN * self.force_limit_n
+        state = replace(state, clean_revs=state.clean_revs + 1 if clean else 0, safe_cost=cost)
+        if state.clean_revs < needed:
+            return state
+        return replace(state, law=self.law.initial_state(state.law.g_hat),
+                       watch=detector.reset(), diverged=False, probe=None,
+                       identified=state.identified and self.probe is None, clean_revs=0,
+                       safe_cost=None, recoveries=state.recoveries + 1)
 
     def hold(self, state: ControlModeState, rev: int) -> ControlModeState:
         """The drive was interrupted before revolution ``rev``, the next one to be updated

@@ -12,7 +12,10 @@ revolution i it measures ε's coefficients at the controlled orders over exactly
 revolution, updates the command (common/control/harmonic_control.py, eqs 4.1–4.5) and addresses it
 to
 revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
-eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``.
+eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``. A diverged loop
+falls back to ``safe`` (zero command) and leaves it after ``controller.recover_revs`` clean
+revolutions, twice as many after each recovery, at most ``controller.max_recoveries`` times
+(common/control/control_mode.py, Recovery).
 
 Time is the sensor node's, per stream (common/wire/stream_clock.py): only the blocks of the
 stream that is the clock are assembled (a block that jumps inside its stream is rejected as
@@ -86,7 +89,8 @@ class ControllerNode:
             # the command amplitude whose actuator share reaches the force limit (eq. 3.12)
             force_limit_n=cfg.allocator.max_force_n / max_force_ratio(
                 g.actuator_radius_m, g.pitch_radius_m, math.radians(g.pressure_angle_deg)),
-            divergence_revs=c.divergence_revs)
+            divergence_revs=c.divergence_revs, recover_revs=c.recover_revs,
+            max_recoveries=c.max_recoveries)
         model = hc.model_secondary_path(
             c.orders, mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
             k0_n_per_m=g.k0_n_per_m, shaft_hz=g.shaft_hz, fs=g.fs_hz, measurement="bandlimited")
@@ -113,7 +117,8 @@ class ControllerNode:
         self.late = 0
         bus.add_counters(lambda: {"late_commands": self.late, "blind_revolutions": self.blind,
                                   "watchdog_restarts": self.control.restarts,
-                                  "probe_retries": self.control.probe_retries})
+                                  "probe_retries": self.control.probe_retries,
+                                  "safe_recoveries": self.control.recoveries})
         bus.add_counters(self.inbox.clock_counters)
         bus.declare_alive()
 
@@ -198,8 +203,13 @@ class ControllerNode:
         self.control, mode, command = self.policy.update(self.control, rev=r.rev,
                                                          error_coeffs=coeffs, cost=cost)
         if self.control.diverged and not was_diverged:
-            log.error("rev %d: control diverged (%s); falling back to the safe state",
-                      r.rev, self.control.watch.reason)
+            needed = self.policy.clean_revs_needed(self.control)
+            log.error("rev %d: control diverged (%s); falling back to the safe state, %s",
+                      r.rev, self.control.watch.reason, "for good" if needed is None else
+                      f"until {needed} clean revolutions")
+        elif was_diverged and not self.control.diverged:
+            log.warning("rev %d: leaving the safe state, the cause gone (recovery %d of %d)",
+                        r.rev, self.control.recoveries, self.policy.max_recoveries)
         command = bounded_force(command)  # whatever the input, the command can be sent
         if self.inbox.backlog_samples() > self.cfg.controller.delay_revs * self.spr:
             # samples of revolution apply_from are already waiting: the command is late
