@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -18,13 +19,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.model.stiffness import SCENARIOS
 from meshguard.common.monitoring.indicator_baseline import MIN_LEARNING_TSAS
 
 RIG_ID = re.compile(r"^[a-z0-9-]{1,32}$")
+DEFAULT_STATE_DIR = "var/meshguard"
+"""The state directory of a deployment that names none: relative to the working directory."""
 
 
-class ConfigError(ValueError):
+class ConfigError(MeshGuardError, ValueError):
     """A configuration key is unknown, of the wrong type or out of its allowed range."""
 
 
@@ -117,7 +121,9 @@ class PlantConfig:
 class AllocatorConfig:
     max_force_n: float = _num(1000.0, 0.0, 1e7, "per-actuator force limit")
     max_slew_n_per_s: float = _num(1e7, 0.0, 1e12, "per-actuator slew-rate limit")
-    watchdog_revs: int = _num(3, 1, 10000, "revolutions without a valid command before ramp")
+    watchdog_revs: int = _num(3, 1, 10000, "sensor revolutions without a valid command before "
+                              "the allocator ramps the drive to zero; without a valid drive "
+                              "for one more, the sensor node ramps it by itself")
 
 
 @dataclass(frozen=True)
@@ -155,7 +161,9 @@ class MonitorConfig:
     baseline_revs: int = _num(10, 1, 100000, "revolutions used to learn the baseline")
     fault_floor_m_per_s2: float = _num(0.01, 0.0, 1e6, "residual rms below which no tooth "
                                        "fault is raised, whatever the baseline")
-    data_dir: str = field(default="var/meshguard", metadata={"doc": "alert store directory"})
+    data_dir: str = field(default="", metadata={
+        "doc": "alert store and baselines directory (empty: the deployment's state directory, "
+               "--state-dir)"})
     baseline_file: str = field(default="", metadata={
         "doc": "healthy baseline (JSON, format meshguard.indicator_baseline): used if it "
                "exists, else learned in this run and written there; never the store's"})
@@ -186,6 +194,12 @@ class MonitorConfig:
     excursion_clear_revs: int = _num(12, 1, 100000, "consecutive revolutions back before it "
                                      "clears")
     excursion_clear_scale_units: float = _num(3.0, 0.0, 1e6, "back: within this many scales")
+
+    @property
+    def store_dir(self) -> Path:
+        """Where the alert store and the baselines live: ``data_dir``, else the default state
+        directory (:func:`with_paths` puts the deployment's there)."""
+        return Path(self.data_dir or DEFAULT_STATE_DIR)
 
     @property
     def learn_revs(self) -> int:
@@ -291,11 +305,23 @@ def _validate_section(name: str, section: Any) -> None:
         if "choices" in f.metadata and value not in f.metadata["choices"]:
             raise ConfigError(f"{key} = {value!r}: must be one of {f.metadata['choices']}")
         if "range" in f.metadata:
-            lo, hi = f.metadata["range"]
-            values = value if isinstance(value, tuple) else (value,)
-            for v in values:
-                if not (lo <= v <= hi) or (isinstance(v, float) and not math.isfinite(v)):
-                    raise ConfigError(f"{key} = {value!r}: allowed range is [{lo}, {hi}]")
+            for v in value if isinstance(value, tuple) else (value,):
+                check_range(key, v, *f.metadata["range"], shown=value)
+
+
+def check_range(key: str, value: float, lo: float, hi: float, *, shown: Any = None) -> None:
+    """The one range check, for the TOML's keys and the command line's options alike:
+    :class:`ConfigError` naming ``key``, the value (``shown``, default ``value``) and the
+    inclusive range ``[lo, hi]`` unless ``lo ≤ value ≤ hi`` and finite.
+
+    >>> check_range("--revs", 0, 1, 10**9)
+    Traceback (most recent call last):
+    ...
+    meshguard.common.config.ConfigError: --revs = 0: allowed range is [1, 1000000000]
+    """
+    if not (lo <= value <= hi) or (isinstance(value, float) and not math.isfinite(value)):
+        raise ConfigError(f"{key} = {value if shown is None else shown!r}: allowed range is "
+                          f"[{lo}, {hi}]")
 
 
 _TYPES: dict[str, type | tuple[type, ...]] = {
@@ -369,6 +395,28 @@ def load(path: str | Path | None = None) -> Config:
     return from_mapping(data)
 
 
+def with_paths(cfg: Config, *, base: Path, state_dir: Path) -> Config:
+    """``cfg`` with every path absolute, the one rule for paths in a TOML file and on the
+    command line alike: a relative path is relative to ``base``, the working directory of the
+    command that reads it (not to the file's directory); an empty ``monitor.data_dir`` is the
+    deployment's ``state_dir``.
+
+    >>> cfg = with_paths(override(Config(), monitor={"baseline_file": "b.json"}),
+    ...                  base=Path("/home/op"), state_dir=Path("/home/op/var/meshguard"))
+    >>> cfg.monitor.baseline_file, cfg.monitor.data_dir
+    ('/home/op/b.json', '/home/op/var/meshguard')
+    """
+    def resolve(path: str) -> str:
+        return path and os.path.abspath(base / Path(path).expanduser())
+
+    mon, st = cfg.monitor, cfg.stiffness
+    return dataclasses.replace(
+        cfg,
+        monitor=dataclasses.replace(mon, data_dir=resolve(mon.data_dir or str(state_dir)),
+                                    baseline_file=resolve(mon.baseline_file)),
+        stiffness=dataclasses.replace(st, table_file=resolve(st.table_file)))
+
+
 def override(cfg: Config, **sections: Any) -> Config:
     """Return ``cfg`` with fields replaced, e.g. ``override(cfg, plant={"scenario": "cracked"})``.
 
@@ -391,6 +439,7 @@ def override(cfg: Config, **sections: Any) -> Config:
 
 
 __all__ = [
+    "DEFAULT_STATE_DIR",
     "MIN_LEARNING_TSAS",
     "SCENARIOS",
     "AllocatorConfig",
@@ -405,8 +454,10 @@ __all__ = [
     "PlantConfig",
     "SensorConfig",
     "StiffnessConfig",
+    "check_range",
     "from_mapping",
     "load",
     "override",
+    "with_paths",
 ]
 

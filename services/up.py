@@ -7,19 +7,23 @@ DAQ bridge replaying or reading it), an allocator, a controller and a monitor, a
 router; the run gets one web dashboard and one Prometheus exporter for every rig (their URLs
 printed; ``--no-dashboard`` / ``--no-exporter`` leave them out). What a user can rely on:
 
+- Everything runs in the caller's working directory, and every relative path resolves there
+  (services/options.py). The deployment's state directory (``--state-dir``, else
+  ``$MESHGUARD_STATE_DIR``, else ``./var/meshguard``) is printed (``state: DIR``) and given to
+  every child: it holds the alert store, the baselines and the run's credentials.
 - A fresh credential set for the run (common/transport/credentials.py: a random password per
-identity,
-  0600 files) is written to ``--credentials DIR`` (default ``$MESHGUARD_CREDENTIALS`` or
-  ``var/meshguard/credentials``) and printed (``credentials: DIR``); the router and every child
-  get ``--credentials DIR``, and ``echo``/``alerts``/``status`` find it at the same default.
+  identity, 0600 files) is written to ``--credentials DIR`` (default
+  ``$MESHGUARD_CREDENTIALS``, else ``<state>/credentials``) and printed (``credentials:
+  DIR``); the router and every child get ``--credentials DIR``, and
+  ``echo``/``alerts``/``status`` started in the same directory find it at the same default.
   A set ``up`` did not make (``meshguard credentials init``) is never replaced (exit 2).
 - A taken port is refused before anything starts (exit 2): ``up`` never joins a bus it did
   not start, and a program that is not a router on the port cannot make it hang; likewise
   the dashboard's and the exporter's HTTP ports. A port taken while a dead router waits for
   its restart ends the run (exit 1).
 - Every child, the router included, is restarted when it dies, after an exponential back-off
-  (:class:`RestartPolicy`); the reason (exit status or signal) is logged. A child that dies
-  more than ``per_minute`` times in a minute ends the run (exit 1); a child that exits with
+  (:class:`RestartPolicy`, up to 30 s between tries, never giving up); the reason (exit
+  status or signal) and the delay are logged at each death. A child that exits with
   status 2 (its options or configuration are wrong: it said why on stderr) is not restarted,
   it ends the run (exit 2). The services reconnect to a restarted router by themselves.
 - The children die with ``up``, even on ``kill -9`` (own process group, parent-death signal:
@@ -44,16 +48,15 @@ import subprocess
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from meshguard.common.config import ConfigError
 from meshguard.common.transport import credentials as credentials_mod
-from meshguard.common.transport.connect import EndpointError, open_client, parse_endpoint
-from meshguard.common.transport.credentials import client_config_for, open_session_as
+from meshguard.common.transport.bus import Received
+from meshguard.common.transport.connect import EndpointError, parse_endpoint
+from meshguard.common.transport.viewer import Alive, ViewerBus, ZenohViewerBus
 from meshguard.common.wire import keys, messages
 from meshguard.services import procs
 from meshguard.services.runtime import graceful_stop
@@ -72,21 +75,19 @@ BAD_CONFIG = 2  # a child's exit status for wrong options or configuration (serv
 
 @dataclass(frozen=True)
 class RestartPolicy:
-    """When to restart a child that died: ``initial_s`` after the first death in a minute,
-    doubling with each further one up to ``max_s``; never after ``per_minute`` restarts in
-    the last 60 s."""
+    """When to restart a child that died: ``initial_s`` after a death that followed at least
+    ``stable_s`` of running, doubling with each further quick death up to ``max_s``; never
+    giving up (only exit status 2, a refused configuration, is not restarted)."""
 
     initial_s: float = 0.25
     max_s: float = 30.0
-    per_minute: int = 10
+    stable_s: float = 60.0
 
-    def delay_s(self, restarts: Sequence[float], now: float) -> float | None:
-        """Seconds to wait before the next restart, given the (monotonic) times of the
-        earlier ones; None: give up."""
-        recent = sum(now - t < 60.0 for t in restarts)
-        if recent >= self.per_minute:
-            return None
-        return min(self.initial_s * 2.0**recent, self.max_s)
+    def next(self, quick_deaths: int, uptime_s: float) -> tuple[float, int]:
+        """``(seconds to wait before restarting, quick deaths counted after this one)`` for a
+        child that died after running ``uptime_s`` seconds, ``quick_deaths`` before it."""
+        streak = 0 if uptime_s >= self.stable_s else quick_deaths
+        return min(self.initial_s * 2.0**min(streak, 64), self.max_s), streak + 1
 
 
 @dataclass
@@ -96,7 +97,8 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
     shows: str | None = None  # a web service: the rig it shows first (and holds its token on)
-    restarts: list[float] = field(default_factory=list)
+    started_at: float = 0.0  # monotonic
+    quick_deaths: int = 0  # deaths in a row, each soon after its start (RestartPolicy)
     restart_at: float | None = None
     done: bool = False  # finished by itself with status 0 (a sensor node at its end)
 
@@ -111,6 +113,7 @@ class Child:
 
     def start(self) -> None:
         self.proc = procs.start(self.argv)
+        self.started_at = time.monotonic()
         self.restart_at = None
 
 
@@ -132,8 +135,8 @@ class Supervisor:
 
     def step(self, now: float) -> int | None:
         """Restart children that are due, schedule restarts for those that died; an exit code
-        once the run is over (every sensor node done: 0; a child restarted too often: 1; a
-        child that refused its configuration: 2)."""
+        once the run is over (every sensor node done: 0; a port taken while the router was
+        down: 1; a child that refused its configuration: 2)."""
         for child in self.children:
             if child.done or child.proc is None:
                 continue
@@ -143,7 +146,6 @@ class Supervisor:
                         log.error("port %d was taken while the router was down; stopping "
                                   "rather than joining a foreign bus", self.port[1])
                         return 1
-                    child.restarts.append(now)
                     child.start()
                     log.info("%s restarted (pid %d)", child.label, child.proc.pid)
                 continue
@@ -159,13 +161,11 @@ class Supervisor:
                 log.error("%s refused its options or configuration (exit status 2, its "
                           "error is above); not restarting it", child.label)
                 return BAD_CONFIG
-            delay = self.policy.delay_s(child.restarts, now)
-            if delay is None:
-                log.error("%s died (%s) after %d restarts within a minute; giving up",
-                          child.label, procs.exit_reason(code), self.policy.per_minute)
-                return 1
-            log.warning("%s died (%s); restarting in %g s", child.label,
-                        procs.exit_reason(code), delay)
+            delay, child.quick_deaths = self.policy.next(child.quick_deaths,
+                                                         now - child.started_at)
+            log.warning("%s died (%s); restarting in %g s (it ran %.1f s; death %d in a row)",
+                        child.label, procs.exit_reason(code), delay, now - child.started_at,
+                        child.quick_deaths)
             child.restart_at = now + delay
         nodes = self.sensor_nodes
         if nodes and all(c.done for c in nodes):
@@ -206,11 +206,13 @@ def plan(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]],
 
 
 def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], *,
-        credentials: Path, web_urls: dict[str, tuple[str, int, str]] | None = None,
+        credentials: Path, state_dir: Path,
+        web_urls: dict[str, tuple[str, int, str]] | None = None,
         policy: RestartPolicy = RestartPolicy()) -> int:
     """Run the router and every rig's services until the sensor nodes are done or a signal
     stops it, with a fresh credential set for this run in ``credentials`` (printed; never
-    replacing a set ``up`` did not make). ``web_urls[service] = (host, port, url)`` for each
+    replacing a set ``up`` did not make) and the deployment's state in ``state_dir`` (printed;
+    the children get it as ``--state-dir``). ``web_urls[service] = (host, port, url)`` for each
     web service of ``service_argv``: its port is checked, its URL printed once it is up.
     Raises :class:`ConfigError` (exit 2) if a port is taken or ``credentials`` holds
     another set."""
@@ -227,8 +229,9 @@ def run(endpoint: str, rigs: Sequence[str], service_argv: dict[str, list[str]], 
         if not procs.port_is_free(web_host, web_port):
             raise ConfigError(f"the {service}'s port {web_port} is taken; choose another with "
                               f"--{service}-port PORT, or leave it out with --no-{service}")
-    credentials = Path(credentials).resolve()  # the children run in the repository root
-    credentials_mod.init_for_run(credentials)
+    credentials = Path(credentials).resolve()
+    credentials_mod.init_for_run(credentials, rigs)
+    print(f"state: {Path(state_dir).resolve()}", flush=True)
     print(f"credentials: {credentials}", flush=True)
     router, services = plan(endpoint, rigs, service_argv, credentials)
     sup = Supervisor(router, services, policy, (host, port))
@@ -256,31 +259,26 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
         return 1
     print(f"router up: {endpoint} (pid {proc.pid})", flush=True)
     announce: queue.Queue[str] = queue.Queue()
-    seen: set[str] = set()
-    activity = [time.monotonic()]  # when the last control/monitor message came
+    seen: set[Alive] = set()
+    activity = _Activity()
 
-    def on_token(sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.PUT and key not in seen:
-            seen.add(key)
-            rig, service, pid = keys.parse_alive(key)
-            where = f"{urls[service]}" if service in urls else f"rig {rig}"
-            announce.put(f"{service} up: {where} (pid {pid})")
+    def on_token(token: Alive, present: bool) -> None:
+        if present and token not in seen:
+            seen.add(token)
+            where = urls.get(token.service, f"rig {token.rig}")
+            announce.put(f"{token.service} up: {where} (pid {token.pid})")
 
-    def on_output(_: zenoh.Sample) -> None:
-        activity[0] = time.monotonic()
-
-    with open_session_as("up", endpoint, credentials, timeout_s=ROUTER_START_S, stop=stop,
-                         log=log) as session:
-        session.liveliness().declare_subscriber(keys.alive("*", "*"), on_token, history=True)
+    with ZenohViewerBus(endpoint, "up", credentials, timeout_s=ROUTER_START_S,
+                        stop=stop) as bus:
+        bus.watch_alive(keys.alive("*", "*"), on_token, history=True)
         for topic in ("control/**", "monitor/**"):
-            session.declare_subscriber(keys.topic("*", topic), on_output)
+            bus.subscribe(keys.topic("*", topic), activity)
         # the sensor nodes last, once the others listen, so no one misses revolution 0
         nodes = sup.sensor_nodes
         others = [c for c in sup.services if c not in nodes]
         for child in others:
             child.start()
-        missing = procs.wait_alive(session, {c.token for c in others},
+        missing = procs.wait_alive(bus, {c.token for c in others},
                                    timeout_s=SERVICES_START_S, stop=stop)
         if missing:
             log.warning("not up after %g s: %s; starting the sensor nodes anyway",
@@ -300,20 +298,31 @@ def _run(sup: Supervisor, endpoint: str, credentials: Path, stop: threading.Even
     return 0
 
 
-def _drain(activity: list[float], stop: threading.Event) -> None:
+class _Activity:
+    """When the last control/monitor message came (monotonic s): a subscription's receiver
+    that keeps nothing else."""
+
+    def __init__(self) -> None:
+        self.last = time.monotonic()
+
+    def push(self, item: Received) -> None:
+        self.last = time.monotonic()
+
+
+def _drain(activity: _Activity, stop: threading.Event) -> None:
     """Wait until no control/monitor message came for ``DRAIN_QUIET_S`` (the consumers have
     handled the last revolutions), at most ``DRAIN_MAX_S``, or ``stop``."""
     log.info("every sensor node finished; waiting for the others to drain what it published")
     deadline = time.monotonic() + DRAIN_MAX_S
     while not stop.is_set():
         now = time.monotonic()
-        if now - activity[0] >= DRAIN_QUIET_S:
+        if now - activity.last >= DRAIN_QUIET_S:
             log.info("drained; stopping every service")
             return
         if now >= deadline:
             log.warning("still busy after %g s; stopping every service anyway", DRAIN_MAX_S)
             return
-        stop.wait(min(POLL_S * 4, DRAIN_QUIET_S - (now - activity[0])))
+        stop.wait(min(POLL_S * 4, DRAIN_QUIET_S - (now - activity.last)))
 
 
 def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
@@ -324,30 +333,27 @@ def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
     ``credentials``. Raises :class:`~meshguard.common.transport.connect.RouterUnavailable` when no
     router answers
     within ``timeout_s``."""
-    with open_client(lambda ms: client_config_for(credentials, "status", endpoint,
-                                                  connect_timeout_ms=ms),
-                     endpoint, timeout_s=timeout_s, stop=stop or threading.Event(),
-                     log=log) as session:
-        live = sorted(procs.alive(session, rig, timeout_s=timeout_s))
-        found = _health_replies(session, rig, timeout_s) if live else {}
+    with ZenohViewerBus(endpoint, "status", credentials, timeout_s=timeout_s,
+                        stop=stop) as bus:
+        live = sorted(bus.alive(rig, timeout_s=timeout_s))
+        found = _health_replies(bus, rig, timeout_s) if live else {}
     return [{**dataclasses.asdict(a), "health": found.get((a.rig, a.service, a.pid))}
             for a in live]
 
 
-def _health_replies(session: zenoh.Session, rig: str, timeout_s: float
+def _health_replies(bus: ViewerBus, rig: str, timeout_s: float
                     ) -> dict[tuple[str, str, int], dict[str, Any]]:
     """Every health reply of ``rig`` (or ``*``) by (rig, service, pid); a reply that does not
     decode, or whose service is not its key's, is logged and left out."""
     out: dict[tuple[str, str, int], dict[str, Any]] = {}
-    # every process answers on its service's key: two instances of one service share it
-    replies = session.get(keys.health(rig), timeout=timeout_s,
-                          consolidation=zenoh.ConsolidationMode.NONE)
-    for reply in replies:
-        if reply.ok is None:
+    # every process answers on its service's key: two instances of one service share it (the
+    # viewer bus consolidates none away)
+    for reply in bus.get(keys.health(rig), timeout=timeout_s):
+        if not reply.ok:
             continue
-        key = str(reply.ok.key_expr)
+        key = reply.key
         try:
-            h = messages.decode(reply.ok.payload.to_bytes(), messages.Health, key=key)
+            h = messages.decode(reply.payload, messages.Health, key=key)
         except messages.MessageError as exc:
             log.warning("health reply on %s rejected: %s", key, exc)
             continue

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from meshguard.services.cli import main
-from tests.conftest import ROOT, Spawn
+from tests.conftest import ROOT, Spawn, until
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -50,7 +50,6 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["sim", "--revs", "0"], "--revs 0: must be ≥ 1"),
     (["sim", "--noise", "-1"], "sensors.noise_rms_m_per_s2 = -1.0: allowed range"),
     (["sim", "--config", "/nonexistent.toml"], "cannot read config file"),
     (["echo", "sensor/accel", "--rig", "Bad!"], "rig id 'Bad!'"),
@@ -63,7 +62,10 @@ def test_sim_ideal_writes_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     (["echo", "sensor/accel", "--timeout", "-3"], "must be a finite number of seconds > 0"),
     (["alerts", "--history", "--timeout", "0"], "must be a finite number of seconds > 0"),
     (["sim", "--out", "/missing/dir/x.npz"], "--out /missing/dir/x.npz: no directory"),
-    (["up", "--rigs", "0"], "--rigs 0: must be ≥ 1"),
+    (["up", "--rigs", "0"], "--rigs = 0: allowed range is [1, 1000]"),
+    (["run", "plant", "--speed", "-1"], "--speed = -1.0: allowed range is [0.0, 10000.0]"),
+    (["run", "plant", "--speed", "nan"], "--speed = nan: allowed range"),
+    (["sim", "--revs", "0"], "--revs = 0: allowed range is [1, 1000000000]"),
     (["up", "--rigs", "2", "--rig", "bench"], "not with --rig"),
     (["up", "--source", "csv:x.csv", "--revs", "5", "--seed", "0"],
      "--seed, --revs: options of the simulated plant, not of --source"),
@@ -84,6 +86,15 @@ def test_a_bad_endpoint_in_the_config_file_exits_2(tmp_path: Path) -> None:
         proc = run_cli(*args, "--config", str(path), timeout=30)
         assert proc.returncode == 2, proc.stderr
         assert "missing :PORT" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_ps_shows_what_runs(router: str, spawn: Spawn) -> None:
+    """A service's process title is ``meshguard <service> <rig>``, not ``python -m ...``."""
+    plant = spawn("run", "plant", "--router", router, "--rig", "bench-2")
+    cmdline = Path(f"/proc/{plant.pid}/cmdline")
+    shown = until(lambda: cmdline.read_bytes().replace(b"\0", b" ").strip().decode()
+                  if b"python" not in cmdline.read_bytes() else "", 30, "the process title")
+    assert shown == "meshguard plant bench-2"
 
 
 def test_echo_prints_json_lines(router: str, spawn: Spawn) -> None:

@@ -20,8 +20,8 @@ from meshguard.common.wire import keys
 from meshguard.common.wire.messages import Alert, MessageError, SampleBlock, decode
 from meshguard.services import procs
 from meshguard.services.rig_feed import history_selector
-from tests.conftest import gone
-from tests.test_faults import RESTART_S, RIG, SERVICES, STARTUP_S, Up, run_cli, service_pid, until
+from tests.conftest import gone, until
+from tests.test_faults import RESTART_S, RIG, SERVICES, STARTUP_S, Up, run_cli, service_pid
 
 REVS_AFTER = 100  # revolutions judged after the router's return (10 s at 600 RPM)
 

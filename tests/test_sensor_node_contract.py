@@ -35,9 +35,8 @@ from meshguard.common.wire.messages import (
 )
 from meshguard.common.wire.run_file import read_run
 from meshguard.services.record import RunWriter
-from tests.conftest import SessionAs, Spawn, wait_alive
+from tests.conftest import SessionAs, Spawn, until, wait_alive
 from tests.test_order_tracking import FS, TEETH, gear_signal, wander, write
-from tests.test_record import wait_for
 
 RIG = "rig1"
 MESH = ("--order-tracking", "mesh", "--mesh-order", str(TEETH), "--shaft-rpm", "600")
@@ -99,7 +98,7 @@ def sensor_info(client: zenoh.Session) -> SensorInfo:
         found.extend(decode(r.ok.payload.to_bytes(), SensorInfo) for r in
                      client.get(keys.topic(RIG, keys.SENSOR_INFO), timeout=1.0) if r.ok)
         return bool(found)
-    wait_for(answered, 30, "a sensor/info reply")
+    until(answered, 30, "a sensor/info reply")
     return found[0]
 
 
@@ -128,7 +127,7 @@ def test_contract(router: str, client: zenoh.Session, session_as: SessionAs, spa
             assert isinstance(msg, SampleBlock)  # the one message type on sensor/accel
             blocks.append(msg)
         return len(blocks) >= 24
-    wait_for(enough, 60, "24 sample blocks")
+    until(enough, 60, "24 sample blocks")
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=20) == 0  # clean stop
     assert [b.seq for b in blocks] == list(range(blocks[0].seq, blocks[0].seq + len(blocks)))
@@ -166,7 +165,7 @@ def test_replay_ends_cleanly_and_mcap_replays_bit_for_bit(
     def last() -> bool:
         blocks.extend(decode(item.payload, SampleBlock) for item in inbox.drain())
         return bool(blocks) and blocks[-1].first_index + 64 == end
-    wait_for(last, 20, "the replay's last block")
+    until(last, 20, "the replay's last block")
     first = blocks[0].first_index
     got = np.concatenate([b.samples for b in blocks], axis=1)
     reference = np.concatenate([decode(m.data, SampleBlock).samples

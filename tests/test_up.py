@@ -12,6 +12,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from meshguard.services import procs
 from meshguard.services.up import RestartPolicy
@@ -35,6 +36,7 @@ def pids_from(lines: list[str]) -> dict[str, int]:
     return found
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     router = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.run(meshguard("up", "--router", router, "--config", config(tmp_path),
@@ -53,6 +55,7 @@ def test_up_runs_every_service_and_exits_0_after_revs(tmp_path: Path) -> None:
     assert "tooth_fault rev 20" in proc.stderr
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_status_lists_live_services_and_sigterm_stops_everything(tmp_path: Path) -> None:
     router = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(meshguard("up", "--router", router, "--config", config(tmp_path),
@@ -93,19 +96,19 @@ def test_status_without_a_router_says_so() -> None:
     assert "no router at" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_restart_policy_backs_off_exponentially_and_gives_up() -> None:
-    policy = RestartPolicy(initial_s=0.25, max_s=2.0, per_minute=6)
-    restarts: list[float] = []
-    delays = []
-    for now in (100.0, 101.0, 102.0, 103.0, 104.0, 105.0):
-        delays.append(policy.delay_s(restarts, now))
-        restarts.append(now)
-    assert delays == [0.25, 0.5, 1.0, 2.0, 2.0, 2.0]
-    assert policy.delay_s(restarts, 106.0) is None  # 6 restarts in the last minute
-    assert policy.delay_s(restarts, 200.0) == 0.25  # a minute later: the count starts over
-    assert policy.delay_s(restarts, 164.5) == 0.5  # only the restart at 105 s still counts
+def test_restart_policy_backs_off_exponentially_and_never_gives_up() -> None:
+    policy = RestartPolicy(initial_s=0.25, max_s=2.0, stable_s=60.0)
+    deaths, delays = 0, []
+    for _ in range(1000):  # a child that dies at once, for ever
+        delay, deaths = policy.next(deaths, uptime_s=0.1)
+        delays.append(delay)
+    assert delays[:6] == [0.25, 0.5, 1.0, 2.0, 2.0, 2.0] and set(delays[6:]) == {2.0}
+    assert deaths == 1000
+    assert policy.next(deaths, uptime_s=60.0) == (0.25, 1)  # it ran a minute: afresh
+    assert policy.next(3, uptime_s=59.9) == (2.0, 4)
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None:
     """``up --rigs 2``: one router, a plant/allocator/controller/monitor set per rig, and one
     dashboard and one exporter for the run (their URLs printed), listed by ``status``;
@@ -155,6 +158,7 @@ def test_up_rigs_2_runs_both_and_alerts_follow_every_rig(tmp_path: Path) -> None
                 p.stdout.close()
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_up_source_replays_a_recording_through_every_service_and_exits_0(
         tmp_path: Path) -> None:
     """``up --source``: the DAQ bridge in place of the plant; the end of the replay ends the
@@ -184,6 +188,7 @@ def test_up_source_replays_a_recording_through_every_service_and_exits_0(
     assert "missing.csv" in refused.stderr and "not restarting it" in refused.stderr
 
 
+@pytest.mark.usefixtures("own_deployment")
 def test_a_second_run_on_the_stored_baseline_raises_no_false_alarm(tmp_path: Path) -> None:
     """The second ``up`` on the same data directory judges from revolution 1 with the first
     run's stored baseline (said in its log): the plant's start-up ringing at revolution 0

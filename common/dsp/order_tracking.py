@@ -65,8 +65,7 @@ per revolution, mesh order 16, noise at 30 % of the mesh amplitude):
   tacho spline and the anti-alias filter see the whole signal): a replay computes the angle
   domain once and publishes it block by block. A live stream goes through
   :mod:`meshguard.common.dsp.order_stream`, which runs these functions on overlapping windows and
-  carries
-  the angle from one to the next. Throughput: ``bench/daq_speed.py``.
+  carries the angle from one to the next. Throughput: ``bench/daq_speed.py``.
 
 Exceptions::
 
@@ -99,6 +98,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import median_filter
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 
 __all__ = [
     "AngleDomain",
@@ -123,7 +123,7 @@ Mode = Literal["tacho", "mesh", "none"]
 MODES: tuple[Mode, ...] = ("tacho", "mesh", "none")
 
 
-class OrderTrackingError(ValueError):
+class OrderTrackingError(MeshGuardError, ValueError):
     """A signal that cannot be brought to the angle domain as asked."""
 
 

@@ -56,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from meshguard.common.arrays import FloatArray
+from meshguard.common.errors import MeshGuardError
 from meshguard.common.wire import keys
 
 SCHEMA_VERSION = 2
@@ -68,7 +69,7 @@ MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.
 Mode = Literal["off", "fixed", "adaptive", "identify", "safe"]
 Severity = Literal["info", "warning", "alarm"]
 AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_saturation",
-                    "watchdog", "indicator_excursion"]
+                    "watchdog", "indicator_excursion", "store_failed"]
 Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
 Signal = Literal["torsional", "residual"]
 Source = Literal["plant", "daq"]
@@ -80,7 +81,7 @@ _RIG = re.compile(r"[a-z0-9-]{1,32}")  # keys.check_rig without the '*' wildcard
 M = TypeVar("M", bound="Message")
 
 
-class MessageError(ValueError):
+class MessageError(MeshGuardError, ValueError):
     """A message that cannot be accepted; ``reason`` names the kind for counting."""
 
     reason = "invalid"
