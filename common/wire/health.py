@@ -10,8 +10,9 @@ message. Names:
   ``seq``);
 - ``rejected/<reason>``: messages its inboxes rejected, by reason (docs/wire-format.md §6);
 - ``gaps``: messages missing by ``seq``; ``overflow``: samples dropped by a full inbox;
-- ``stream_restarts``: new sensor streams (a restarted sensor node) its revolution assembly
-  started afresh on; ``incomplete_revs``: revolutions it could not complete;
+- ``stream_restarts``: new sensor streams (a restarted sensor node) its sensor stream's clock
+  took after the first (common/wire/stream_clock.py), its revolution assembly starting afresh
+  on each; ``incomplete_revs``: revolutions it could not complete;
 - whatever a service adds with ``Bus.add_counters`` (``late_drives``, …); the monitor's alert
   store: ``store_failed`` (1 while it fails: the ``store_failed`` alert is raised),
   ``store_pending`` (records waiting to be stored), ``store_failures`` (failed attempts),
