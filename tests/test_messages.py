@@ -23,12 +23,12 @@ import types
 import typing
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -53,13 +53,19 @@ from meshguard.common.wire.messages import (
     TfdFrame,
     WrongRig,
 )
+from meshguard.common.wire.stream_clock import StreamClock
 
 RIG = "rig-1"
 T_NS = 1_700_000_000_000_000_000
 EPOCH = 0x0123456789ABCDEF
+STREAM = 0x7EDCBA9876543210  # the sensor stream a control message's revolutions count in
 WIRE_FORMAT_DOC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
 FAST = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+# the fuzz tests: the same examples every run and no example database, so that a red run is
+# a bug in the decoder, reproducible by running the test again, never a random draw
+FUZZ = settings(FAST, derandomize=True, database=None)
+SNAN_F4 = b"\x01\x00\x80\x7f"  # a float32 signalling NaN: numpy warns when it casts it
 
 
 # ---------------------------------------------------------------------------------------------
@@ -93,13 +99,13 @@ def _sensor_info() -> SensorInfo:
 def _actuator_drive() -> ActuatorDrive:
     return ActuatorDrive(rig=RIG, seq=3, t_ns=T_NS, rev=9,
                          forces=_rng().uniform(-500.0, 500.0, (3, 512)), command_seq=41,
-                         watchdog=True, clipped=True)
+                         watchdog=True, clipped=True, stream_epoch=STREAM)
 
 
 def _control_command() -> ControlCommand:
     return ControlCommand(rig=RIG, seq=41, t_ns=T_NS, apply_from_rev=9, orders=(16, 32),
                           w_n=np.array([12.5, -3.0]), v_n=np.array([0.25, 7.0]),
-                          mode="adaptive")
+                          mode="adaptive", stream_epoch=STREAM)
 
 
 def _controller_state() -> ControllerState:
@@ -108,12 +114,13 @@ def _controller_state() -> ControllerState:
                            command_w=np.array([12.5, 0.0]), command_v=np.array([0.25, 0.0]),
                            path_re=np.array([1e-3, 2e-3]), path_im=np.array([-2e-3, 0.0]),
                            late=1, rejected=0, gaps=2, clipped=False, watchdog=False,
-                           diverged=False)
+                           diverged=False, sensor_conflict=True, stream_epoch=STREAM)
 
 
 def _allocator_state() -> AllocatorState:
     return AllocatorState(rig=RIG, seq=9, t_ns=T_NS, rev=9, peak_force_n=120.0,
-                          max_residual=1e-9, clipped=False, watchdog=True, rejected=0, stale=1)
+                          max_residual=1e-9, clipped=False, watchdog=True, rejected=0, stale=1,
+                          sensor_conflict=True, stream_epoch=STREAM)
 
 
 def _alert() -> Alert:
@@ -539,6 +546,11 @@ def _element(value: float) -> Callable[[dict[str, Any]], Any]:
     return edit
 
 
+def _f4_signalling_nan(arr: dict[str, Any]) -> Any:
+    f4 = _wire_array(_array_of(arr), "<f4")
+    return {**f4, "data": SNAN_F4 + f4["data"][4:]}
+
+
 def _reshape(shape: Callable[[tuple[int, ...]], tuple[int, ...]]) -> Callable[[dict], Any]:
     return lambda arr: _wire_array(_array_of(arr).reshape(shape(_array_of(arr).shape)),
                                    arr["dtype"])
@@ -611,6 +623,7 @@ def _array_cases(cls: type[Message], name: str) -> list[Any]:
         (f"{name}.shape=huge", _edit_array(name, _with(shape=[2**31 + 1], data=b"")),
          InvalidValue),
         (f"{name}.f4", _edit_array(name, lambda a: _wire_array(_array_of(a), "<f4")), None),
+        (f"{name}.f4-snan", _edit_array(name, _f4_signalling_nan), InvalidValue),
     ]
     if _array_of(_wire_map(cls)[name]).ndim > 1:
         cases.append((f"{name}.flattened", _edit_array(name, _reshape(lambda s: (math.prod(s),))),
@@ -647,17 +660,21 @@ def _range_cases(cls: type[Message]) -> list[Any]:
                      ("channel_mountings", ["gear_tangential"] * 3),
                      ("channel_units", ["g"] * 5), ("channel_units", ["g", "g", "g", "x" * 33])],
         ActuatorDrive: [("rev", -1), ("rev", 2**45 + 1), ("command_seq", -2),
-                        ("command_seq", 2**63)],
+                        ("command_seq", 2**63), ("stream_epoch", -1),
+                        ("stream_epoch", 2**63)],
         ControlCommand: [("apply_from_rev", -1), ("apply_from_rev", 2**45 + 1), ("orders", []),
                          ("orders", [0, 32]), ("orders", [16, 32769]), ("orders", [16, "a"]),
                          ("orders", [16, True]), ("orders", [16]), ("orders", [16, 16]),
-                         ("mode", "turbo"), ("mode", "Adaptive")],
+                         ("mode", "turbo"), ("mode", "Adaptive"), ("stream_epoch", -1),
+                         ("stream_epoch", 2**63)],
         ControllerState: [("cost", -1.0), ("rev", -1), ("rev", 2**45 + 1), ("late", -1),
                           ("rejected", 2**63), ("gaps", -1), ("mode", "turbo"),
-                          ("orders", [16]), ("orders", [16, 32, 48]), ("orders", [16, 16])],
+                          ("orders", [16]), ("orders", [16, 32, 48]), ("orders", [16, 16]),
+                          ("stream_epoch", -1), ("stream_epoch", 2**63)],
         AllocatorState: [("peak_force_n", -1.0), ("peak_force_n", 1.1e7),
                          ("max_residual", -1e-9), ("rev", -1), ("rev", 2**45 + 1),
-                         ("rejected", -1), ("stale", 2**63)],
+                         ("rejected", -1), ("stale", 2**63), ("stream_epoch", -1),
+                         ("stream_epoch", 2**63)],
         Alert: [("severity", "panic"), ("kind", "nonsense"), ("rev", -1), ("rev", 2**45 + 1),
                 ("tooth", -1), ("tooth", 10000), ("id", ""), ("id", "x" * 257),
                 ("angle_span_deg", [1.0]),
@@ -781,6 +798,18 @@ def test_missing_fields_with_defaults_take_the_default() -> None:
     assert drive.watchdog is False and drive.clipped is False
 
 
+@pytest.mark.parametrize("cls", [ActuatorDrive, ControlCommand, ControllerState, AllocatorState],
+                         ids=lambda c: c.__name__)
+def test_a_control_message_from_before_stream_epochs_still_decodes(cls: type[Message]) -> None:
+    """Without ``stream_epoch`` (and ``sensor_conflict``) a message means what it meant
+    before they were added: no stream named (0), no conflict."""
+    obj = {k: v for k, v in _wire_map(cls).items() if k not in ("stream_epoch",
+                                                                 "sensor_conflict")}
+    msg = m.decode(_pack(obj), cls)
+    assert msg.stream_epoch == 0  # type: ignore[attr-defined]
+    assert getattr(msg, "sensor_conflict", False) is False
+
+
 @pytest.mark.parametrize("name", ["t_ns", "epoch"])
 def test_t_ns_and_epoch_are_required_on_the_wire(name: str) -> None:
     obj = _wire_map(SampleBlock)
@@ -849,21 +878,19 @@ def _check_all_decoders(data: bytes) -> None:
         _assert_contract(data, cls)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(FUZZ, max_examples=400)
 @given(data=st.binary(max_size=400))
 def test_fuzz_random_bytes(data: bytes) -> None:
     _check_all_decoders(data)
 
 
-@settings(max_examples=300, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=300)
 @given(obj=OBJECTS | st.dictionaries(KEYS, OBJECTS, max_size=8))
 def test_fuzz_random_msgpack_objects(obj: Any) -> None:
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=150, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=150)
 @given(data=st.data(), cls=CLASSES)
 def test_fuzz_header_with_random_fields(data: st.DataObject, cls: type[Message]) -> None:
     names = [f.name for f in dataclasses.fields(cls)]
@@ -873,8 +900,7 @@ def test_fuzz_header_with_random_fields(data: st.DataObject, cls: type[Message])
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=400, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=400)
 @given(data=st.data(), cls=CLASSES, value=OBJECTS)
 def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value: Any) -> None:
     obj = _wire_map(cls)
@@ -886,8 +912,7 @@ def test_fuzz_one_field_replaced(data: st.DataObject, cls: type[Message], value:
         assert isinstance(_outcome(packed, cls), MessageError)
 
 
-@settings(max_examples=300, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@settings(FUZZ, max_examples=300)
 @given(data=st.data(), value=OBJECTS)
 def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
     cls = data.draw(st.sampled_from([SampleBlock, SensorInfo, ActuatorDrive, ControlCommand,
@@ -899,16 +924,31 @@ def test_fuzz_one_array_part_replaced(data: st.DataObject, value: Any) -> None:
     _check_all_decoders(_pack(obj))
 
 
-@settings(max_examples=400, deadline=None,
-          suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
-@given(data=st.data(), cls=CLASSES)
-def test_fuzz_bit_flips_and_byte_edits(data: st.DataObject, cls: type[Message]) -> None:
-    raw = bytearray(_pack(_wire_map(cls)))
-    for _ in range(data.draw(st.integers(1, 3))):
-        i = data.draw(st.integers(0, len(raw) - 1))
-        raw[i] = data.draw(st.sampled_from([raw[i] ^ (1 << data.draw(st.integers(0, 7))),
-                                            data.draw(st.integers(0, 255))]))
-    _check_all_decoders(bytes(raw))
+ByteEdit = tuple[int, Literal["flip", "set"], int]
+# (position, modulo the message's length; flip bit ``value % 8`` or set the byte to ``value``)
+BYTE_EDITS = st.lists(st.tuples(st.integers(0, 2**16), st.sampled_from(["flip", "set"]),
+                                st.integers(0, 255)), min_size=1, max_size=3)
+
+
+def _edited(raw: bytes, edits: list[ByteEdit]) -> bytes:
+    out = bytearray(raw)
+    for pos, how, value in edits:
+        i = pos % len(out)
+        out[i] = out[i] ^ (1 << value % 8) if how == "flip" else value
+    return bytes(out)
+
+
+def _overwrite_array_start(cls: type[Message], name: str, data: bytes) -> list[ByteEdit]:
+    """The edits that overwrite the first bytes of array ``name`` in ``cls``'s wire bytes."""
+    start = _pack(_wire_map(cls)).index(_wire_map(cls)[name]["data"])
+    return [(start + k, "set", b) for k, b in enumerate(data)]
+
+
+@settings(FUZZ, max_examples=400)
+@given(cls=CLASSES, edits=BYTE_EDITS)
+@example(cls=TfdFrame, edits=_overwrite_array_start(TfdFrame, "image", SNAN_F4))  # seen once
+def test_fuzz_bit_flips_and_byte_edits(cls: type[Message], edits: list[ByteEdit]) -> None:
+    _check_all_decoders(_edited(_pack(_wire_map(cls)), edits))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1092,6 +1132,27 @@ def test_a_sensor_restart_restarts_the_revolution_assembly() -> None:
     replayed = _revolution_blocks(A, range(0, 1))[0]  # an old block of the first run
     assert inbox.revolutions_of(replayed) == [] and inbox.rejects.counts["stale"] == 1
     assert inbox.restarts == 1
+
+
+def test_with_a_clock_per_stream_a_restart_loses_no_revolution_and_a_jump_none() -> None:
+    """The controller's inbox: the new stream becomes the clock after a revolution of it,
+    and that revolution is assembled from the blocks held meanwhile; a block jumped inside
+    its stream is rejected as clock_jump and assembles nothing."""
+    inbox = SampleInbox("test", samples_per_rev=512, clock=StreamClock(512))
+    done = [r.rev for item in _revolution_blocks(A, range(0, 3)) for r in
+            inbox.revolutions_of(item)]
+    jumped = SampleBlock(rig=RIG, epoch=A, seq=100, t_ns=T_NS, first_index=3 * 512 + 10**7,
+                         fs_hz=5120.0, samples_per_rev=512, angle_rad=0.0,
+                         samples=np.zeros((3, 512)))  # a whole revolution, far ahead
+    assert inbox.revolutions_of(_received(jumped)) == []
+    assert dict(inbox.rejects.counts) == {"clock_jump": 1}
+    done += [r.rev for item in _revolution_blocks(A, range(3, 4))[1:] for r in
+             inbox.revolutions_of(item)]  # (its seq 24 was taken by the forged one: stale)
+    new = [(r.rev, r.samples[0, 0]) for item in _revolution_blocks(B, range(0, 3)) for r in
+           inbox.revolutions_of(item)]
+    assert done == [0, 1, 2] and new == [(0, float(B)), (1, float(B)), (2, float(B))]
+    assert inbox.restarts == 1 and inbox.epoch == B
+
 
 
 
