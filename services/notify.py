@@ -3,10 +3,9 @@
 On start it catches up from the monitors' stored history (the ``monitor/alerts/history``
 queryable), then follows ``monitor/alerts`` live; when a monitor comes up again it catches up
 once more. Which alerts go out and in what order is ``meshguard.common.monitoring.delivery``'s:
-after each alert
-dealt with, the rig's mark (the alert's raising time and id) is written to the state file
-(atomically), so a restarted notifier — even after ``kill -9`` — delivers nothing twice and
-skips nothing. A failed POST (network error, timeout, HTTP 5xx, 408, 429) is retried with
+after each alert dealt with, the rig's mark (the alert's raising time and id) is written to the
+state file (atomically), so a restarted notifier — even after ``kill -9`` — delivers nothing twice
+and skips nothing. A failed POST (network error, timeout, HTTP 5xx, 408, 429) is retried with
 exponential back-off, holding back the alerts behind it; another HTTP error is logged and the
 alert passed over. Each POST carries the header ``Idempotency-Key: <alert id>``.
 

@@ -3,8 +3,7 @@ benches and the tests (the watch on their liveliness tokens is the transport's,
 ``meshguard.common.transport.viewer``, named here too).
 
 A child started by :func:`start` runs ``python -m meshguard.services.cli ARGS`` in its own process
-group
-(so a terminal's Ctrl-C reaches only the parent, which stops its children in order) and gets
+group (so a terminal's Ctrl-C reaches only the parent, which stops its children in order) and gets
 SIGTERM from the kernel when its parent dies, even by ``kill -9`` (Linux
 ``prctl(PR_SET_PDEATHSIG)``): nothing outlives the process that started it.
 """

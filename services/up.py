@@ -331,8 +331,7 @@ def status(endpoint: str, rig: str, *, timeout_s: float, credentials: Path,
     ``health`` (the reply to its ``health/<service>`` query as a dict, counters as ints; None
     when a live service did not answer within ``timeout_s``), asked as the viewer identity of
     ``credentials``. Raises :class:`~meshguard.common.transport.connect.RouterUnavailable` when no
-    router answers
-    within ``timeout_s``."""
+    router answers within ``timeout_s``."""
     with ZenohViewerBus(endpoint, "status", credentials, timeout_s=timeout_s,
                         stop=stop) as bus:
         live = sorted(bus.alive(rig, timeout_s=timeout_s))

@@ -7,8 +7,7 @@ sample clock paces the node), advances the node's clock by ``read_samples / fs``
 the output watchdog on that clock, writes as many output samples (the drive player's, zeros
 when the watchdog has expired) and feeds the scaled samples to the streaming order tracker
 (:mod:`meshguard.common.dsp.order_stream`); the angle-domain revolutions it completes are handed
-out in
-blocks of ``block_samples``. A drive offered (:meth:`LiveNode.offer`, or passed to
+out in blocks of ``block_samples``. A drive offered (:meth:`LiveNode.offer`, or passed to
 :meth:`LiveNode.step`) is converted to volts with the limits
 (:class:`meshguard.common.sources.live_daq.DriveScaling`), queued on the player at the last
 measured speed, and kicks the driver's hardware watchdog (if it has one); a node whose

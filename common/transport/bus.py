@@ -662,8 +662,7 @@ def _alive_pairs(found: list[str]) -> list[tuple[str, int]]:
 class ZenohBus(_Wiring):
     """One service's zenoh session for one rig (:class:`Bus`), as the identity of ``service``
     from the credential directory ``credentials`` (common/transport/credentials.py). Waits for the
-    router
-    as long as it takes, until ``stop`` is set
+    router as long as it takes, until ``stop`` is set
     (:class:`~meshguard.common.transport.connect.ConnectInterrupted`)."""
 
     def __init__(self, endpoint: str, rig: str, service: str, credentials: Path, *,

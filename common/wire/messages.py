@@ -694,8 +694,7 @@ class Metrics(Message):
 
     Every value must be finite. An indicator that is undefined for this revolution (a ratio
     with a zero denominator, which :mod:`meshguard.common.dsp.gear_metrics` returns as NaN) is left
-    out of
-    ``values``, never sent as NaN.
+    out of ``values``, never sent as NaN.
     """
 
     TYPE: ClassVar[str] = "metrics"

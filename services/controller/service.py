@@ -10,8 +10,7 @@ command, common/control/path_probe.py) and tracked by recursive identification a
 neither gets zero commands (said in the log, counted as ``blind`` revolutions). Once per
 revolution i it measures ε's coefficients at the controlled orders over exactly that
 revolution, updates the command (common/control/harmonic_control.py, eqs 4.1–4.5) and addresses it
-to
-revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
+to revolution ``i + 1 + delay_revs``. Modes: ``off`` (zero command), ``fixed`` (ΔF = αF cos Nθ,
 eq. 2.22) and ``adaptive``; before ``control_start_rev`` it behaves as ``off``. A diverged loop
 falls back to ``safe`` (zero command) and leaves it after ``controller.recover_revs`` clean
 revolutions, twice as many after each recovery, at most ``controller.max_recoveries`` times
