@@ -33,7 +33,7 @@ from meshguard.common.config import Config, override
 from meshguard.common.control import harmonic_control as hc
 from meshguard.common.dsp.revolution import AssemblerState, Revolution, feed
 from meshguard.common.model import sensors
-from meshguard.common.transport.bus import Inbox, NumberedPublisher, Received
+from meshguard.common.transport.bus import Inbox, MemoryNetwork, Received
 from meshguard.common.wire.messages import ControlCommand, SampleBlock
 
 RIG = "bench"
@@ -61,32 +61,6 @@ def coefficients_python(error: np.ndarray, orders: Sequence[int], spr: int,
             im += x * math.sin(a)
         out.append(complex(2.0 * re / spr, -2.0 * im / spr))
     return np.array(out)
-
-
-class _NullPut:
-    """Stands in for a zenoh publisher: keeps the byte count."""
-
-    def __init__(self) -> None:
-        self.bytes = 0
-
-    def put(self, payload: bytes) -> None:
-        self.bytes += len(payload)
-
-
-class _NullBus:
-    """Enough of :class:`meshguard.common.transport.bus.Bus` for ``ControllerNode``: publishers
-    encode, nothing is sent."""
-
-    rig = RIG
-
-    def publisher(self, topic: str, *, control: bool) -> NumberedPublisher:
-        return NumberedPublisher(_NullPut(), self.rig)  # type: ignore[arg-type]
-
-    def subscribe(self, topic: str, inbox: Inbox, *, rig: str | None = None) -> None:
-        pass
-
-    def declare_alive(self) -> None:
-        pass
 
 
 @dataclass
@@ -158,9 +132,9 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
         return coefficients_python(e, orders, spr, a)
 
     loops = {name: Loop(name, law.initial_state(path)) for name in ("lib", "fft", "py")}
-    node = ControllerNode(cfg, _NullBus())  # type: ignore[arg-type]
+    node = ControllerNode(cfg, MemoryNetwork().bus(RIG, "controller"))  # publishes to nobody
     node_loop = Loop("node")
-    allocator = AllocatorNode(cfg, _NullBus())  # type: ignore[arg-type]
+    allocator = AllocatorNode(cfg, MemoryNetwork().bus(RIG, "allocator"))
     alloc_loop = Loop("allocator")
     alloc_inbox = Inbox("bench-allocator")
     asm_loop = Loop("assemble")
@@ -239,9 +213,9 @@ def micro_benchmark(n_revs: int, py_every: int = 5, warmup: int = 50) -> str:
     row("fusion + revolution_coefficients + update + encode", loops["lib"], "pipe-lib")
     row("  same with numpy rfft per revolution (baseline)", loops["fft"], "pipe-lib")
     row("  same with pure-Python projection (baseline)", loops["py"], "pipe-lib")
-    row("ControllerNode.on_revolution (+ state msg, null bus)", node_loop)
+    row("ControllerNode.on_revolution (+ state msg, memory bus)", node_loop)
     row("decode 8 SampleBlocks + assemble (revolution.feed)", asm_loop)
-    row("allocator: decode command + on_command (null bus)", alloc_loop)
+    row("allocator: decode command + on_command (memory bus)", alloc_loop)
     row("coefficients only: revolution_coefficients", coef_loops["lib"], "coef-lib")
     row("coefficients only: numpy rfft (baseline)", coef_loops["fft"], "coef-lib")
     row("coefficients only: pure-Python loop (baseline)", coef_loops["py"], "coef-lib")
