@@ -19,7 +19,14 @@ import zenoh
 from meshguard.common.transport import credentials, rig_policy
 from meshguard.common.wire import keys
 from tests.conftest import free_port
-from tests.test_access_control import POLICY, TIMEOUT_S, Heard, control_publisher, flush
+from tests.test_access_control import (
+    POLICY,
+    TIMEOUT_S,
+    Bus,
+    Heard,
+    control_publisher,
+    forged_reaches,
+)
 
 RIGS = ("rig1", "rig2")
 
@@ -31,11 +38,8 @@ def creds(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return directory
 
 
-class RigBus:
+class RigBus(Bus):
     """Sessions of ``role@rig`` (or ``viewer``) identities on routers of one set."""
-
-    def __init__(self, creds: Path, stack: ExitStack) -> None:
-        self.creds, self.stack = creds, stack
 
     def open(self, who: str, endpoint: str) -> zenoh.Session:
         role, _, rig = who.partition("@")
@@ -43,7 +47,7 @@ class RigBus:
                                              connect_timeout_ms=int(TIMEOUT_S * 1000))
         return self.stack.enter_context(zenoh.open(conf))
 
-    def router(self, *, widen: str | None = None) -> str:
+    def router(self, *, widen: str | None = None) -> str:  # type: ignore[override]
         """A router on the set (its ACL bound to the set's rigs); ``widen=rig``: the planted
         bug, that rig's bound rules widened to every rig again."""
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -66,22 +70,10 @@ def bus(creds: Path) -> Iterator[RigBus]:
 
 def heard_from(bus: RigBus, endpoint: str, key: str, *, forger: str, legit: str,
                receiver: str) -> bool:
-    """Whether ``forger``'s put on ``key`` reaches ``receiver`` while ``legit``'s does."""
-    publisher = control_publisher(bus.open(legit, endpoint), key)
-    forging = bus.open(forger, endpoint)
-    heard = Heard()
-    subscriber = bus.open(receiver, endpoint).declare_subscriber(key, heard)
-    n = 0
-    while not heard.wait(lambda got: bool(got), timeout=0.1) and n < TIMEOUT_S * 10:
-        publisher.put(b"legit-%d" % n)
-        n += 1
-    assert heard.payloads, f"{legit}'s put on {key} never arrived (positive control)"
-    forging.put(key, b"forged")
-    flush(forging)
-    publisher.put(b"legit-after")
-    assert heard.wait(lambda got: b"legit-after" in got), f"{legit}'s put on {key} lost"
-    subscriber.undeclare()
-    return b"forged" in heard.payloads
+    """Whether ``forger``'s put on ``key`` reaches ``receiver`` while ``legit``'s does, all on
+    one router (tests/test_access_control.py's check)."""
+    return forged_reaches(bus, key, forger=forger, legit=legit, receiver=receiver,
+                          forger_at=endpoint, receiver_at=endpoint)
 
 
 # (topic, its owner's role, a receiver of rig1)
