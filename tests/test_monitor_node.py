@@ -218,3 +218,36 @@ def test_a_restarted_stream_of_the_same_signals_goes_on_learning(
     rig.new_stream(sensor_info(names))  # the sensor node restarted
     rig.feed(rig.cfg.monitor.learn_revs - 10, 2)
     assert (rig.node.judge is not None) == learned
+
+
+
+def test_a_second_stream_on_the_same_indices_or_a_jumped_block_restarts_nothing(
+        tmp_path: Path) -> None:
+    """The measured failure: a second stream on the same indices restarted the monitor's
+    stream 3 136 times in 5 s. Now the monitor's clock stays with the stream it had (as the
+    controller's does): every revolution of it is analysed once, in order, and the other
+    stream's blocks and a block jumped by 10⁷ revolutions are counted, never the clock."""
+    rig = Rig(tmp_path)
+    rig.feed(3, 3)
+    other = rig.network.bus("rig1", "plant").publisher(keys.SENSOR_ACCEL, control=False)
+    quarter = SPR // 4
+    wave = np.cos(TEETH * 2 * np.pi * np.arange(SPR) / SPR) * np.ones((3, 1))
+    for rev in range(3, 9):  # the second stream interleaved block by block (a mirror)
+        for k in range(4):
+            for pub, scale in ((rig.pub, 1.0), (other, 1.5)):
+                pub.send(SampleBlock, first_index=rev * SPR + k * quarter, fs_hz=5120.0,
+                         samples_per_rev=SPR, angle_rad=2 * np.pi * k / 4,
+                         samples=scale * wave[:, k * quarter:(k + 1) * quarter])
+                rig.node.on_block(rig.node.samples.next_revolutions(timeout=0))
+    rig.rev = 9
+    rig.pub.send(SampleBlock, first_index=10**7 * SPR, fs_hz=5120.0, samples_per_rev=SPR,
+                 angle_rad=0.0, samples=np.zeros((3, SPR)))
+    rig.node.on_block(rig.node.samples.next_revolutions(timeout=0))
+    rig.feed(2, 3)
+    metrics, _ = rig.published()
+    assert sorted(metrics) == list(range(11))
+    samples = rig.node.samples
+    assert samples.restarts == 0 and samples.clock_state.other_blocks == 24
+    assert samples.rejects.counts["clock_jump"] == 1
+    counters = rig.node.bus.health().counters
+    assert counters["other_stream_blocks"] == 24 and counters["sensor_conflicts"] == 1

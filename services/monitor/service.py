@@ -7,7 +7,13 @@ pipeline each block's stream epoch with the time, asks ``sensor/info`` when the 
 so (``meshguard.services.sensor_stream.ask_layout``, as the controller does, at most
 ``INFO_TIMEOUT_S``; the pipeline asks again after ``INFO_RETRY_S``, doubling up to
 ``INFO_RETRY_MAX_S``), hands it the revolutions (``SampleInbox(channels=None)``: 1–16 rows)
-and ``control/state``, and publishes, stores and logs what comes out. An unanswered stream of
+and ``control/state``, and publishes, stores and logs what comes out.
+
+Time is the sensor node's, per stream (common/wire/stream_clock.py), as the controller and the
+allocator keep it: only the blocks of the stream that is the clock are assembled, so a second
+stream on the same indices or a block whose index jumped is counted (``other_stream_blocks``,
+``rejected/clock_jump``) and never restarts the stream; a new epoch that takes over the clock
+(a restarted sensor node) is a new stream, as before. An unanswered stream of
 three rows is taken at once to be the report's three tangential sensors (the simulated
 plant's layout, and every earlier sensor node's; a warning says so), as the controller takes
 it: both then read the same rows, and at worst three housing channels are fused into a signal
@@ -62,6 +68,7 @@ from meshguard.common.wire.messages import (
     Metrics,
     TfdFrame,
 )
+from meshguard.common.wire.stream_clock import StreamClock
 from meshguard.services.sensor_stream import ask_layout
 
 from .store import EarlierRun, IndicatorBaselineRecord, StoreKeeper, ToothBaselineRecord
@@ -159,8 +166,9 @@ class MonitorNode:
 
     def __init__(self, cfg: Config, bus: Bus, *, fresh_baseline: bool = False) -> None:
         self.bus = bus
-        self.samples = SampleInbox("monitor", cfg.gear.samples_per_rev, maxsize=16384,
-                                   channels=None)
+        spr = cfg.gear.samples_per_rev
+        self.samples = SampleInbox("monitor", spr, maxsize=16384, channels=None,
+                                   clock=StreamClock(spr))
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
         self.store = StoreKeeper(cfg.monitor.store_dir.absolute() / "alerts.sqlite", bus.rig,
@@ -179,6 +187,7 @@ class MonitorNode:
             self.choice, active_kinds=self.store.earlier.active_kinds,
             active_excursions=self.store.earlier.active_excursions)
         bus.add_counters(self.store.counters)
+        bus.add_counters(self.samples.clock_counters)
         log.info("baseline: %s", self.choice.describe())
         self._store_health()  # what opening the store found
 
