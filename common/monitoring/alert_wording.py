@@ -6,7 +6,8 @@ One function per alert kind, so each text is written once:
 
 - :func:`control_diverged` (the controller's ``diverged`` flag), :func:`actuator_saturation`
   and :func:`watchdog` (the allocator's ``clipped`` and ``watchdog`` flags), :func:`sensor_gap`
-  (samples lost), from :class:`~meshguard.common.monitoring.alert_flags.AlertFlags`;
+  (samples lost), :func:`sensor_conflict` (two sensor streams live at once), from
+  :class:`~meshguard.common.monitoring.alert_flags.AlertFlags`;
 - :func:`tooth_fault` from :class:`~meshguard.common.monitoring.tooth_fault_policy.ToothVerdict`;
 - :func:`indicator_excursion` from
   :class:`~meshguard.common.monitoring.indicator_baseline.ExcursionEvent`;
@@ -90,6 +91,18 @@ def sensor_gap(change: Change, rev: int, *, lost_now: int, lost_total: int) -> A
                   "monitoring and control skip incomplete revolutions.",
                   "The sensor stream is complete again.",
                   {"gaps": float(lost_total)})
+
+
+def sensor_conflict(change: Change, rev: int) -> AlertDecision:
+    """Two sensor streams are live at once on the rig's ``sensor/accel`` (its clock, from
+    revolution ``rev`` of the stream it stays with), or only one is left again."""
+    return decide("sensor_conflict", change, rev, "alarm",
+                  "Two sensor streams are live on this rig at once (a second sensor node, or "
+                  "forged samples): no one can tell which is the gear, so the actuators get "
+                  "zero drive and tooth faults are not judged until one is left; find and "
+                  "stop the other publisher.",
+                  "Only one sensor stream is left: control and tooth-fault judgement resume.",
+                  {})
 
 
 def tooth_fault(change: Change, rev: int, *, severity: Severity, ratio: float | None,

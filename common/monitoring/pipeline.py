@@ -26,7 +26,10 @@ against the indicator baseline (``indicator_excursion`` alerts, raised and clear
 and indicator, for the signals loud enough to mean something:
 ``monitor_signals.audible``). From ``control/state`` (:meth:`~MonitorPipeline.on_controller`,
 :meth:`~MonitorPipeline.on_allocator`) come ``control_diverged``, ``actuator_saturation`` and
-``watchdog`` alerts; from the stream's count of lost samples ``sensor_gap``.
+``watchdog`` alerts; from the stream's count of lost samples ``sensor_gap``; from the caller's
+stream clock (common/wire/stream_clock.py: two sensor streams live at once on the rig's
+``sensor/accel``) ``sensor_conflict``, raised on the first revolution of a conflict and cleared
+after ``tooth.clear_revs`` revolutions without one: one alarm, however the conflict flickers.
 
 Learning gates. A baseline not given (``monitor_baseline.BaselineChoice``) is learned in this
 run: the tooth-fault residual by the policy's own gates, the indicators from ``learn_revs``
@@ -40,7 +43,15 @@ earlier run left raised (from the store), so they clear.
 A revolution in which the applied command stepped rings the mesh at its natural frequency from
 0°: the tooth-fault policy raises its threshold by the predicted ringing, does not learn from
 revolutions where it is large, and does not judge revolutions where it would drown a fault
-(``control_transient`` in the metrics). The alerts' wording is
+(``control_transient`` in the metrics). The step is the larger of the controller's own and the
+one the allocator's drives (``allocator_state`` of the stream being analysed:
+``tooth_fault_policy.DriveHistory``) say was applied, whoever sent the command.
+
+Suspensions. Tooth faults are not judged (nor learned) while the ``sensor_conflict`` alarm is
+raised, nor over a revolution whose drive the allocator clipped (``actuator_saturation``), nor
+for ``tooth.settle_revs`` revolutions after either (``ToothFaultPolicy.suspension``); the
+metrics say so per reason: ``suspended_sensor_conflict`` and ``suspended_actuator_saturation``
+(1 for a revolution not judged for that reason, else 0). The alerts' wording is
 ``meshguard.common.monitoring.alert_wording``.
 """
 
@@ -77,7 +88,10 @@ from meshguard.common.monitoring.monitor_signals import (
     plan_signals,
 )
 from meshguard.common.monitoring.tooth_fault_policy import (
+    SUSPENSIONS,
     CommandHistory,
+    DriveHistory,
+    Suspension,
     ToothFaultPolicy,
     ToothFaultState,
     ToothVerdict,
@@ -85,7 +99,8 @@ from meshguard.common.monitoring.tooth_fault_policy import (
 from meshguard.common.wire.messages import AllocatorState, ControllerState
 from meshguard.common.wire.sensor_layout import LayoutError, SensorLayout
 
-FLAG_KINDS = frozenset({"control_diverged", "actuator_saturation", "watchdog", "sensor_gap"})
+FLAG_KINDS = frozenset({"control_diverged", "actuator_saturation", "watchdog", "sensor_gap",
+                        "sensor_conflict"})
 """The alert kinds of :class:`~meshguard.common.monitoring.alert_flags.AlertFlags`."""
 _T = TypeVar("_T")
 
@@ -152,6 +167,8 @@ class MonitorState:
     judge: ib.ExcursionJudge | None
     """The indicator judge (None: its baseline is not learned yet)."""
     commands: CommandHistory
+    drives: DriveHistory
+    """What the allocator drove (its ``allocator_state``)."""
     choice: BaselineChoice
     restored_excursions: frozenset[tuple[str, str]] = frozenset()
     """(signal, indicator) raised by an earlier run, for a judge learned in this run."""
@@ -272,6 +289,9 @@ class MonitorPipeline:
     delay_revs : int
         The controller's delay: its command computed after revolution i applies from
         ``i + 1 + delay_revs``.
+    force_ratio : float
+        Peak actuator force per N of the mesh force's amplitude, ``|f/P0|_max`` (eq. 3.12),
+        for the command steps the drives mean (``DriveHistory``).
     layout_retry : LayoutRetry
         When to ask ``sensor/info`` again.
     image_orders : int
@@ -290,6 +310,7 @@ class MonitorPipeline:
     learn_max_step_ratio: float
     indicator_floor_rms: float
     delay_revs: int
+    force_ratio: float
     layout_retry: LayoutRetry = LayoutRetry()
     image_orders: int = 64
 
@@ -316,7 +337,8 @@ class MonitorPipeline:
             flags=AlertFlags.restored(active & FLAG_KINDS, clear_revs=self.tooth.clear_revs),
             judge=None if choice.indicators is None else ib.ExcursionJudge(
                 choice.indicators, self.excursion).restored(excursions),
-            commands=CommandHistory(self.delay_revs), choice=choice,
+            commands=CommandHistory(self.delay_revs), drives=DriveHistory(self.force_ratio),
+            choice=choice,
             restored_excursions=excursions)
 
     # -- control/state ------------------------------------------------------------------------
@@ -330,7 +352,11 @@ class MonitorPipeline:
         return replace(state, commands=commands, flags=flags), Output(alerts=alerts)
 
     def on_allocator(self, state: MonitorState, s: AllocatorState) -> Step:
-        """The allocator's ``clipped`` and ``watchdog`` flags."""
+        """The allocator's drive for revolution ``s.rev`` of its stream (for the command step
+        and the saturation that suspend tooth-fault judgement) and its ``clipped`` and
+        ``watchdog`` flags."""
+        state = replace(state, drives=state.drives.add(
+            s.stream_epoch, s.rev, peak_force_n=s.peak_force_n, clipped=s.clipped))
         flags, clipped = state.flags.update("actuator_saturation", s.clipped)
         flags, watchdog = flags.update("watchdog", s.watchdog)
         alerts = []
@@ -394,10 +420,28 @@ class MonitorPipeline:
                 Output(notes=(Note("warning", text),)))
 
     # -- revolutions --------------------------------------------------------------------------
-    def on_revolution(self, state: MonitorState, r: Revolution, *, lost: int, rejected: int
-                      ) -> Step:
+    def on_revolution(self, state: MonitorState, r: Revolution, *, lost: int, rejected: int,
+                      conflict: bool = False) -> Step:
         """Judge revolution ``r`` of the stream; ``lost``: revolutions or blocks the stream
-        has lost so far, ``rejected``: messages the service has rejected so far."""
+        has lost so far, ``rejected``: messages the service has rejected so far,
+        ``conflict``: whether the stream clock sees two sensor streams live at once."""
+        flags, change = state.flags.update("sensor_conflict", conflict)
+        state = replace(state, flags=flags)
+        state, out = self._on_revolution(state, r, lost=lost, rejected=rejected)
+        if change is None:
+            return state, out
+        return state, Output(alerts=(wording.sensor_conflict(change, r.rev),)).then(out)
+
+    def _suspension(self, state: MonitorState, rev: int) -> Suspension | None:
+        """Why tooth faults are not judged over ``rev`` now (module docstring), if at all."""
+        if state.flags.active("sensor_conflict"):
+            return "sensor_conflict"
+        if state.drives.clipped(state.stream.epoch, rev):
+            return "actuator_saturation"
+        return None
+
+    def _on_revolution(self, state: MonitorState, r: Revolution, *, lost: int, rejected: int
+                       ) -> Step:
         plan = state.stream.plan
         if plan is None:
             return replace(state, layout_unknown_revs=state.layout_unknown_revs + 1,
@@ -413,7 +457,9 @@ class MonitorPipeline:
         analysis = self.analysis.analyse(window, images=images)
         tooth, verdict = self.tooth.update(
             state.tooth, rev=r.rev, residual_rms_m_per_s2=analysis.residual_rms,
-            command_step_n=state.commands.step_n(r.rev))
+            command_step_n=max(state.commands.step_n(r.rev),
+                               state.drives.step_n(state.stream.epoch, r.rev)),
+            suspend=self._suspension(state, r.rev))
         state = replace(state, tooth=tooth)
         if verdict.learned is not None:
             state, learned = self._tooth_learned(state, plan, verdict.learned, r.rev)
@@ -519,7 +565,9 @@ class MonitorPipeline:
             "layout_unknown_revs": float(state.layout_unknown_revs),
             "indicators_judged": float(state.judged),
             "effort_n": state.commands.effort_n(rev),
-            "control_transient": float(verdict.transient)}))
+            "control_transient": float(verdict.transient),
+            **{f"suspended_{reason}": float(verdict.suspended == reason)
+               for reason in SUSPENSIONS}}))
 
     def _frames(self, rev: int, a: RevolutionAnalysis) -> tuple[Frame, ...]:
         order_max = float(a.orders[-1] + (a.orders[1] - a.orders[0]))

@@ -17,6 +17,20 @@ natural frequency from 0°, like a crack's edge would. The policy predicts that 
   (counted as a control transient);
 - adds the ringing in quadrature to the expected residual of the revolutions it judges.
 
+Whose step. The step is the larger of the controller's own (:meth:`CommandHistory.step_n`)
+and the one the allocator actually drove (:meth:`DriveHistory.step_n`, from its
+``allocator_state``): a command from anyone else, a watchdog ramp or a drive zeroed during a
+sensor conflict steps the mesh as much as the controller's own step does.
+
+Suspensions. While the monitor cannot trust what it hears -- two sensor streams are live at
+once (``sensor_conflict``), or the actuators saturate (``actuator_saturation``: the drive is not
+what was commanded, and a forged or runaway command rings the mesh far beyond any step the
+policy allows for) -- the caller names the reason (:data:`Suspension`) and the policy neither
+learns from nor judges the revolution, nor the ``settle_revs`` revolutions after the last one
+so named (the ringing, and the analysis window that still holds the disturbed revolution);
+the verdict says why (:attr:`ToothVerdict.suspended`), a raised alert is neither raised again
+nor cleared meanwhile.
+
 Baseline. Learned (``fault_detection.BaselineLearner``: the median and the scaled MAD) over
 the first ``baseline_revs`` admitted revolutions from ``skip_revs`` on (the plant's start-up
 ringing), or given (a baseline file, the alert store). Evidence of a fault: the residual rms
@@ -43,6 +57,9 @@ from meshguard.common.monitoring import fault_detection as fd
 from meshguard.common.monitoring.fault_detection import Change
 
 Severity = Literal["warning", "alarm"]
+Suspension = Literal["sensor_conflict", "actuator_saturation"]
+SUSPENSIONS: tuple[Suspension, ...] = ("sensor_conflict", "actuator_saturation")
+"""Why fault judgement may be suspended (module docstring), in the order they are named."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +112,65 @@ class CommandHistory:
 
 
 @dataclass(frozen=True)
+class DriveRecord:
+    """What the allocator drove over one revolution: the peak actuator force (N) and whether
+    the force or slew limits clipped it."""
+
+    peak_force_n: float
+    clipped: bool
+
+
+@dataclass(frozen=True)
+class DriveHistory:
+    """The allocator's drives (``allocator_state``) by (sensor stream, revolution): what was
+    actually applied, whoever commanded it. Keeps the latest ``memory_revs`` drives.
+
+    ``force_ratio`` is the peak actuator force per N of the mesh force's amplitude,
+    ``|f/P0|_max`` of eq. 3.12 (``meshguard.common.model.actuators.max_force_ratio``). For
+    drives ``f = P0(θ) g(θ)`` of two commands C and C', ``|max|f| − max|f'|| ≤ max|f − f'| ≤
+    |f/P0|_max Σ_n |C_n − C'_n|``, so a change of the peak force bounds the command step from
+    below: ``Σ_n |ΔC_n| ≥ |Δ peak| / |f/P0|_max``.
+    """
+
+    force_ratio: float
+    memory_revs: int = 256
+    drives: Mapping[tuple[int, int], DriveRecord] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.force_ratio) and self.force_ratio > 0):
+            raise ValueError(f"Parameter force_ratio={self.force_ratio!r} is not a finite "
+                             "number > 0!")
+
+    def add(self, stream_epoch: int, rev: int, *, peak_force_n: float, clipped: bool
+            ) -> DriveHistory:
+        """With the drive for revolution ``rev`` of sensor stream ``stream_epoch`` (0: before
+        the allocator knew the stream); the oldest beyond ``memory_revs`` forgotten."""
+        drives = {**self.drives, (stream_epoch, rev): DriveRecord(peak_force_n, clipped)}
+        for key in list(drives)[:max(0, len(drives) - self.memory_revs)]:
+            del drives[key]
+        return replace(self, drives=drives)
+
+    def at(self, stream_epoch: int | None, rev: int) -> DriveRecord | None:
+        """The drive for ``rev`` of ``stream_epoch`` (or, failing that, the one addressed
+        before the allocator knew the stream), if known."""
+        own = None if stream_epoch is None else self.drives.get((stream_epoch, rev))
+        return own if own is not None else self.drives.get((0, rev))
+
+    def step_n(self, stream_epoch: int | None, rev: int) -> float:
+        """``|peak(rev) − peak(rev − 1)| / force_ratio`` (N): the least command step that
+        drive change means (class docstring); 0 if either drive is unknown."""
+        now, before = self.at(stream_epoch, rev), self.at(stream_epoch, rev - 1)
+        if now is None or before is None:
+            return 0.0
+        return abs(now.peak_force_n - before.peak_force_n) / self.force_ratio
+
+    def clipped(self, stream_epoch: int | None, rev: int) -> bool:
+        """Whether the drive for ``rev`` was clipped (False if unknown)."""
+        drive = self.at(stream_epoch, rev)
+        return drive is not None and drive.clipped
+
+
+@dataclass(frozen=True)
 class ToothFaultState:
     """What :class:`ToothFaultPolicy` carries from one revolution to the next."""
 
@@ -103,6 +179,12 @@ class ToothFaultState:
     alert: fd.Hysteresis
     transients: int = 0
     """Revolutions not judged because of a control transient."""
+    suspension: Suspension | None = None
+    """The latest reason judgement was suspended for (None: never)."""
+    suspended_rev: int = 0
+    """The latest revolution that reason was named for."""
+    suspended_revs: int = 0
+    """Revolutions not judged because of a suspension (its settling included)."""
 
 
 @dataclass(frozen=True)
@@ -123,6 +205,8 @@ class ToothVerdict:
     """Residual rms over the healthy level (:meth:`ToothFaultPolicy.healthy_ratio`)."""
     severity: Severity
     """Of a raised alert: ``alarm`` from ``alarm_ratio`` on."""
+    suspended: Suspension | None = None
+    """Not learned from nor judged for this reason (or settling after it)."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +236,9 @@ class ToothFaultPolicy:
         from a file or an earlier run it was judged at once and raised a false alarm.
     clear_revs : int
         Quiet judged revolutions before a raised alert clears.
+    settle_revs : int
+        Revolutions after the last one of a suspension still not learned from nor judged
+        (the analysis window and the ringing of the disturbance).
     """
 
     floor_m_per_s2: float
@@ -167,6 +254,7 @@ class ToothFaultPolicy:
     skip_ringing_share: float = 3.0
     skip_revs: int = 1
     clear_revs: int = 5
+    settle_revs: int = 2
 
     def __post_init__(self) -> None:
         for name in ("floor_m_per_s2", "damping_ratio", "evidence_sigma",
@@ -182,7 +270,8 @@ class ToothFaultPolicy:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 1):
                 raise ValueError(f"Parameter {name}={value!r} is not a finite number >= 1!")
-        for name, least in (("baseline_revs", 1), ("skip_revs", 0), ("clear_revs", 1)):
+        for name, least in (("baseline_revs", 1), ("skip_revs", 0), ("clear_revs", 1),
+                            ("settle_revs", 0)):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= least):
                 raise ValueError(f"Parameter {name}={value!r} is not an int >= {least}!")
@@ -220,13 +309,32 @@ class ToothFaultPolicy:
                                    natural_rad_per_s=self.natural_rad_per_s,
                                    revolution_s=self.revolution_s)
 
+    def suspension(self, state: ToothFaultState, rev: int, reason: Suspension | None
+                   ) -> tuple[ToothFaultState, Suspension | None]:
+        """The state with ``reason`` named for revolution ``rev`` (None: none), and why
+        ``rev`` is suspended: ``reason``, or the last one while it settles (``settle_revs``
+        after the revolution it was last named for; a revolution before that one, of a
+        restarted stream, is not)."""
+        if reason is not None:
+            state = replace(state, suspension=reason, suspended_rev=rev)
+        since = rev - state.suspended_rev
+        settling = state.suspension is not None and 0 <= since <= self.settle_revs
+        return state, state.suspension if settling else None
+
     def update(self, state: ToothFaultState, *, rev: int, residual_rms_m_per_s2: float,
-               command_step_n: float = 0.0) -> tuple[ToothFaultState, ToothVerdict]:
+               command_step_n: float = 0.0, suspend: Suspension | None = None
+               ) -> tuple[ToothFaultState, ToothVerdict]:
         """Judge revolution ``rev`` from its residual rms (m/s²) and the step (N) of the
-        command applied from its start. A non-finite residual is neither learned from nor
-        judged."""
+        command applied from its start, unless judgement is suspended (``suspend``: why, for
+        this revolution; :meth:`suspension`). A non-finite residual is neither learned from
+        nor judged."""
         residual = residual_rms_m_per_s2
         ringing = self.ringing_rms(command_step_n)
+        state, suspended = self.suspension(state, rev, suspend)
+        if suspended is not None:
+            return (replace(state, suspended_revs=state.suspended_revs + 1),
+                    ToothVerdict(ringing, False, None, False, None, None, "warning",
+                                 suspended))
         transient = ringing > self.skip_ringing_share * self.healthy_level(state.baseline)
         state = replace(state, transients=state.transients + transient)
         learned = None

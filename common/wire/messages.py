@@ -69,7 +69,7 @@ MAX_FORCE_N = 1e7  # any force or force amplitude on the wire (config.allocator.
 Mode = Literal["off", "fixed", "adaptive", "identify", "safe"]
 Severity = Literal["info", "warning", "alarm"]
 AlertKind = Literal["tooth_fault", "control_diverged", "sensor_gap", "actuator_saturation",
-                    "watchdog", "indicator_excursion", "store_failed"]
+                    "watchdog", "indicator_excursion", "store_failed", "sensor_conflict"]
 Kernel = Literal["wvd", "pwvd", "spwvd", "choi_williams", "swt"]
 Signal = Literal["torsional", "residual"]
 Source = Literal["plant", "daq"]

@@ -45,6 +45,7 @@ from typing import Any
 
 from meshguard.common.config import Config, ConfigError
 from meshguard.common.dsp.revolution import Revolution
+from meshguard.common.model.actuators import max_force_ratio
 from meshguard.common.monitoring import indicator_baseline as ib
 from meshguard.common.monitoring.alert_wording import AlertDecision, store_failed
 from meshguard.common.monitoring.monitor_baseline import BaselineChoice, choose_baseline
@@ -92,12 +93,15 @@ def analysis_options(cfg: Config) -> dict[str, Any]:
 
 
 def tooth_fault_policy(cfg: Config) -> ToothFaultPolicy:
-    """The tooth-fault policy for ``cfg`` (thresholds at their defaults)."""
+    """The tooth-fault policy for ``cfg`` (thresholds at their defaults; a suspension settles
+    over the analysis window and one revolution more, for the ringing, which decays by
+    e⁻¹⁹ per revolution)."""
     g = cfg.gear
     return ToothFaultPolicy(
         floor_m_per_s2=cfg.monitor.fault_floor_m_per_s2, baseline_revs=cfg.monitor.baseline_revs,
         mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
-        natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz)
+        natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz,
+        settle_revs=cfg.monitor.window_samples // g.samples_per_rev + 1)
 
 
 def excursion_policy(cfg: Config) -> ib.ExcursionPolicy:
@@ -121,6 +125,8 @@ def monitor_pipeline(cfg: Config) -> MonitorPipeline:
         tfd_every_revs=m.tfd_every_revs, learn_revs=m.learn_revs,
         learn_max_step_ratio=m.learn_max_step_ratio, indicator_floor_rms=m.indicator_floor_rms,
         delay_revs=cfg.controller.delay_revs,
+        force_ratio=max_force_ratio(g.actuator_radius_m, g.pitch_radius_m,
+                                    math.radians(g.pressure_angle_deg)),
         layout_retry=LayoutRetry(INFO_RETRY_S, INFO_RETRY_MAX_S), image_orders=IMAGE_ORDERS)
 
 
@@ -214,7 +220,8 @@ class MonitorNode:
         for r in revolutions:
             self._act(self.pipeline.on_revolution(
                 self.state, r, lost=self.samples.lost,
-                rejected=self.samples.rejects.total + self.states.rejects.total))
+                rejected=self.samples.rejects.total + self.states.rejects.total,
+                conflict=self.samples.clock_state.conflict))
 
     def on_states(self) -> None:
         """Every ``control/state`` message waiting."""
@@ -293,10 +300,10 @@ class MonitorNode:
             if not self.samples.peek():
                 self.bus.wait(stop, WAIT_S)
         log.info("monitor stopped: %d alerts published, %d rejected %s, %d control "
-                 "transients skipped", self.alert_pub.seq, self.samples.rejects.total
-                 + self.states.rejects.total, dict(self.samples.rejects.counts
-                                                   + self.states.rejects.counts),
-                 self.state.tooth.transients)
+                 "transients and %d suspended revolutions not judged", self.alert_pub.seq,
+                 self.samples.rejects.total + self.states.rejects.total,
+                 dict(self.samples.rejects.counts + self.states.rejects.counts),
+                 self.state.tooth.transients, self.state.tooth.suspended_revs)
         if self.layout_unknown_revs:
             log.info("%d revolutions skipped: the stream's layout was not known",
                      self.layout_unknown_revs)
