@@ -5,9 +5,12 @@ run plant``, the replays and live devices of ``meshguard run daq``).
 Publishes the node's blocks on ``sensor/accel`` with the sensor-stream QoS (DROP), answers
 ``sensor/info`` from the node's :class:`~meshguard.common.sources.sensor_node.NodeInfo` and the
 deployment's geometry, declares ``alive/<service>``, validates the ``actuator/drive`` messages
-(a drive must be one revolution of the three actuators: (3, samples_per_rev)) and offers the
-valid ones to the node with the revolution they are addressed to; the node decides what it
-does with them. Pacing (:class:`~meshguard.common.sources.pacing.Pacer`): ``speed`` × real time
+(a drive must be one revolution of the three actuators: (3, samples_per_rev), and for the
+stream this node publishes: a drive whose ``stream_epoch`` names another stream, computed for a
+previous incarnation of the node, is rejected as ``stream`` and counted,
+:func:`~meshguard.common.control.drive_schedule.drives_this_stream`) and offers the valid ones
+to the node with the revolution they are addressed to; the node decides what it does with
+them. Pacing (:class:`~meshguard.common.sources.pacing.Pacer`): ``speed`` × real time
 of the node's source time, 0 for unpaced (a live node: its device's sample clock paces it); a
 stall of more than a revolution resumes from the wall clock (counted) instead of bursting the
 backlog out. ``lockstep`` waits (bounded) at each revolution boundary for a drive that applies
@@ -32,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from meshguard.common.config import Config
+from meshguard.common.control.drive_schedule import drives_this_stream
 from meshguard.common.dsp.order_tracking import OrderTrackingError
 from meshguard.common.errors import MeshGuardError
 from meshguard.common.sources.live_node import DeviceError
@@ -144,6 +148,11 @@ class SensorWiring:
             if drive.forces.shape != (3, self.spr):
                 self.drives.rejects.add("shape", f"drive forces {drive.forces.shape}, "
                                                  f"expected (3, {self.spr})")
+                continue
+            if not drives_this_stream(drive.stream_epoch, self.accel.epoch):
+                self.drives.rejects.add("stream", f"drive for rev {drive.rev} of sensor stream "
+                                                  f"{drive.stream_epoch:x}; this node's stream "
+                                                  f"is {self.accel.epoch:x}")
                 continue
             self.drives_received += 1
             applies_from = self.node.offer(drive.rev, drive.forces)

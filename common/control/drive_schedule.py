@@ -1,6 +1,14 @@
 """The sensor node's side of the timing model (ARCHITECTURE.md): which drive applies when, and
 the node's own watchdog.
 
+Whose drives (:func:`drives_this_stream`). A drive names the sensor stream its revolution
+counts in (``stream_epoch``, the ``epoch`` of that stream's blocks). Only a drive for the
+stream the node publishes now may move its actuators: one computed for a previous incarnation
+of the node (a plant restarted while the allocator's clock was still on the old stream)
+addresses revolutions of another clock, and the node ignores it (counted by the caller). A
+drive that names no stream (0) was addressed before the allocator knew any: the start-up
+handshake of the timing model, which applies.
+
 Addressed drives (:class:`DriveSchedule`). A drive addressed to revolution r applies from r's
 first sample. One that arrives after r has begun is late: it applies from the next revolution
 boundary and is counted. Of the drives due at a boundary the newest applies.
@@ -37,9 +45,19 @@ import numpy as np
 from meshguard.common.arrays import FloatArray
 from meshguard.common.control.allocation import ramp_to_zero
 
-__all__ = ["DriveSchedule", "NodeWatchdog", "Phase"]
+__all__ = ["DriveSchedule", "NodeWatchdog", "Phase", "drives_this_stream"]
 
 Phase = Literal["drive", "hold", "ramp", "zero"]
+
+
+def drives_this_stream(stream_epoch: int, epoch: int) -> bool:
+    """Whether a drive naming sensor stream ``stream_epoch`` may apply to the stream of epoch
+    ``epoch`` the node publishes (module docstring): its own, or none named (0).
+
+    >>> [drives_this_stream(s, 7) for s in (7, 0, 6)]
+    [True, True, False]
+    """
+    return stream_epoch in (0, epoch)
 
 
 @dataclass(frozen=True)
