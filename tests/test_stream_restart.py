@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import itertools
 import math
-import queue
 import statistics
 import subprocess
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +34,7 @@ from meshguard.common.wire.messages import (
 )
 from tests.closed_loop import toml
 from tests.conftest import SessionAs, Spawn
+from tests.forged import Forger, Mirror
 
 RIG = "rig1"
 SPEED = "1"  # × real time: 10 revolutions per second
@@ -167,16 +166,6 @@ def test_a_plant_killed_and_restarted_is_controlled_again_within_20_revolutions(
     assert health(client, "controller").counters["stream_restarts"] == 1
 
 
-@dataclass
-class Forger:
-    """A sensor-identity session that publishes on the rig's ``sensor/accel``."""
-
-    session: zenoh.Session
-
-    def put(self, block: SampleBlock) -> None:
-        self.session.put(keys.topic(RIG, keys.SENSOR_ACCEL), block.encode())
-
-
 @pytest.fixture
 def forger(session_as: SessionAs) -> Forger:
     return Forger(session_as("plant"))
@@ -227,47 +216,6 @@ def test_one_block_jumped_by_ten_million_is_counted_and_moves_no_clock(
     assert max(d.rev for d in after) < forged_at + 100  # the clock never jumped
     assert not any(s.diverged for s in loop.controller)
     assert loop.allocator[-1].stale == 0 and not loop.allocator[-1].watchdog
-
-
-class Mirror:
-    """A second stream on the same indices: every block of the real stream again, in an
-    epoch of its own, from the sensor identity (a thread; the zenoh callback only queues)."""
-
-    def __init__(self, forger: Forger, client: zenoh.Session, stream: int) -> None:
-        self.forger, self.stream = forger, stream
-        self.epoch = new_epoch()
-        self.blocks: queue.Queue[bytes] = queue.Queue(maxsize=1000)
-        self.sent = 0
-        self.stop = threading.Event()
-        self.sub = client.declare_subscriber(keys.topic(RIG, keys.SENSOR_ACCEL),
-                                             self._queue)
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _queue(self, sample: zenoh.Sample) -> None:
-        if not self.stop.is_set():
-            self.blocks.put_nowait(sample.payload.to_bytes())
-
-    def _run(self) -> None:
-        while not self.stop.is_set():
-            try:
-                block = decode(self.blocks.get(timeout=0.1), SampleBlock)
-            except queue.Empty:
-                continue
-            if block.epoch == self.stream:
-                self.forger.put(SampleBlock(
-                    rig=RIG, epoch=self.epoch, seq=self.sent, first_index=block.first_index,
-                    fs_hz=block.fs_hz, samples_per_rev=block.samples_per_rev,
-                    angle_rad=block.angle_rad, samples=1.5 * block.samples))
-                self.sent += 1
-
-    def __enter__(self) -> Mirror:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=5)
-        self.sub.undeclare()
 
 
 @pytest.mark.timeout(180)
