@@ -7,7 +7,13 @@ pipeline each block's stream epoch with the time, asks ``sensor/info`` when the 
 so (``meshguard.services.sensor_stream.ask_layout``, as the controller does, at most
 ``INFO_TIMEOUT_S``; the pipeline asks again after ``INFO_RETRY_S``, doubling up to
 ``INFO_RETRY_MAX_S``), hands it the revolutions (``SampleInbox(channels=None)``: 1–16 rows)
-and ``control/state``, and publishes, stores and logs what comes out. An unanswered stream of
+and ``control/state``, and publishes, stores and logs what comes out.
+
+Time is the sensor node's, per stream (common/wire/stream_clock.py), as the controller and the
+allocator keep it: only the blocks of the stream that is the clock are assembled, so a second
+stream on the same indices or a block whose index jumped is counted (``other_stream_blocks``,
+``rejected/clock_jump``) and never restarts the stream; a new epoch that takes over the clock
+(a restarted sensor node) is a new stream, as before. An unanswered stream of
 three rows is taken at once to be the report's three tangential sensors (the simulated
 plant's layout, and every earlier sensor node's; a warning says so), as the controller takes
 it: both then read the same rows, and at worst three housing channels are fused into a signal
@@ -39,6 +45,7 @@ from typing import Any
 
 from meshguard.common.config import Config, ConfigError
 from meshguard.common.dsp.revolution import Revolution
+from meshguard.common.model.actuators import max_force_ratio
 from meshguard.common.monitoring import indicator_baseline as ib
 from meshguard.common.monitoring.alert_wording import AlertDecision, store_failed
 from meshguard.common.monitoring.monitor_baseline import BaselineChoice, choose_baseline
@@ -62,6 +69,7 @@ from meshguard.common.wire.messages import (
     Metrics,
     TfdFrame,
 )
+from meshguard.common.wire.stream_clock import StreamClock
 from meshguard.services.sensor_stream import ask_layout
 
 from .store import EarlierRun, IndicatorBaselineRecord, StoreKeeper, ToothBaselineRecord
@@ -85,12 +93,15 @@ def analysis_options(cfg: Config) -> dict[str, Any]:
 
 
 def tooth_fault_policy(cfg: Config) -> ToothFaultPolicy:
-    """The tooth-fault policy for ``cfg`` (thresholds at their defaults)."""
+    """The tooth-fault policy for ``cfg`` (thresholds at their defaults; a suspension settles
+    over the analysis window and one revolution more, for the ringing, which decays by
+    e⁻¹⁹ per revolution)."""
     g = cfg.gear
     return ToothFaultPolicy(
         floor_m_per_s2=cfg.monitor.fault_floor_m_per_s2, baseline_revs=cfg.monitor.baseline_revs,
         mass_kg=g.mass_kg, damping_ratio=g.damping_ratio,
-        natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz)
+        natural_rad_per_s=math.sqrt(g.k0_n_per_m / g.mass_kg), revolution_s=1.0 / g.shaft_hz,
+        settle_revs=cfg.monitor.window_samples // g.samples_per_rev + 1)
 
 
 def excursion_policy(cfg: Config) -> ib.ExcursionPolicy:
@@ -114,6 +125,8 @@ def monitor_pipeline(cfg: Config) -> MonitorPipeline:
         tfd_every_revs=m.tfd_every_revs, learn_revs=m.learn_revs,
         learn_max_step_ratio=m.learn_max_step_ratio, indicator_floor_rms=m.indicator_floor_rms,
         delay_revs=cfg.controller.delay_revs,
+        force_ratio=max_force_ratio(g.actuator_radius_m, g.pitch_radius_m,
+                                    math.radians(g.pressure_angle_deg)),
         layout_retry=LayoutRetry(INFO_RETRY_S, INFO_RETRY_MAX_S), image_orders=IMAGE_ORDERS)
 
 
@@ -159,8 +172,9 @@ class MonitorNode:
 
     def __init__(self, cfg: Config, bus: Bus, *, fresh_baseline: bool = False) -> None:
         self.bus = bus
-        self.samples = SampleInbox("monitor", cfg.gear.samples_per_rev, maxsize=16384,
-                                   channels=None)
+        spr = cfg.gear.samples_per_rev
+        self.samples = SampleInbox("monitor", spr, maxsize=16384, channels=None,
+                                   clock=StreamClock(spr))
         self.states = Inbox("monitor-state")
         self.queries = QueryInbox()
         self.store = StoreKeeper(cfg.monitor.store_dir.absolute() / "alerts.sqlite", bus.rig,
@@ -179,6 +193,7 @@ class MonitorNode:
             self.choice, active_kinds=self.store.earlier.active_kinds,
             active_excursions=self.store.earlier.active_excursions)
         bus.add_counters(self.store.counters)
+        bus.add_counters(self.samples.clock_counters)
         log.info("baseline: %s", self.choice.describe())
         self._store_health()  # what opening the store found
 
@@ -205,7 +220,8 @@ class MonitorNode:
         for r in revolutions:
             self._act(self.pipeline.on_revolution(
                 self.state, r, lost=self.samples.lost,
-                rejected=self.samples.rejects.total + self.states.rejects.total))
+                rejected=self.samples.rejects.total + self.states.rejects.total,
+                conflict=self.samples.clock_state.conflict))
 
     def on_states(self) -> None:
         """Every ``control/state`` message waiting."""
@@ -284,10 +300,10 @@ class MonitorNode:
             if not self.samples.peek():
                 self.bus.wait(stop, WAIT_S)
         log.info("monitor stopped: %d alerts published, %d rejected %s, %d control "
-                 "transients skipped", self.alert_pub.seq, self.samples.rejects.total
-                 + self.states.rejects.total, dict(self.samples.rejects.counts
-                                                   + self.states.rejects.counts),
-                 self.state.tooth.transients)
+                 "transients and %d suspended revolutions not judged", self.alert_pub.seq,
+                 self.samples.rejects.total + self.states.rejects.total,
+                 dict(self.samples.rejects.counts + self.states.rejects.counts),
+                 self.state.tooth.transients, self.state.tooth.suspended_revs)
         if self.layout_unknown_revs:
             log.info("%d revolutions skipped: the stream's layout was not known",
                      self.layout_unknown_revs)
