@@ -345,7 +345,9 @@ class FaultRecord:
     recovery_s: float | None = None
     before: str = ""  # what was wrong before the recovery
     upsets_later: int = 0
-    alerts: str = ""  # alerts raised (↑) and cleared (↓) in its window
+    alarms: int = 0  # alarm-severity alerts raised in its window
+    warnings: int = 0  # warning-severity alerts raised in its window
+    alerts: str = ""  # alerts raised (↑) and cleared (↓) in its window, by kind
     skipped: str = ""
     t_mono: float = 0.0
     t_wall: float = 0.0
@@ -649,8 +651,8 @@ class Soak:
                     k += 1
                 self.stop.wait(0.005)
             pub.undeclare()
-        record.detail = (f"{sent} blocks as sensor of {RIG} in {self.args.forge_s:g} s: "
-                         f"epoch {jumped:x} jumped, {duplicated:x} duplicated")
+        record.detail = (f"{sent} blocks as sensor of {RIG} in {self.args.forge_s:g} s, "
+                         f"epochs {jumped:x} (jumped), {duplicated:x} (duplicated)")
 
     def install_crack(self) -> None:
         """The check phase: the plant restarted with the crack (module docstring)."""
@@ -738,7 +740,8 @@ class Report:
     true_alarm_in_history: bool
     false_alarms: list[dict[str, Any]]
     crack_indicator_alarms: list[dict[str, Any]]
-    warnings: dict[str, int]
+    warnings: dict[str, dict[str, int]]  # kind → window → raised
+    false_by_kind: dict[str, dict[str, int]]  # kind → window → raised
     alert_table: list[list[str]]
     memory: list[dict[str, Any]]
     unexpected_deaths: dict[str, int]
@@ -802,14 +805,18 @@ def build_report(soak: Soak, history: list[dict[str, Any]] | None, history_error
     crack_indicators = [a for a in in_crack if a["kind"] == "indicator_excursion"]
     false = [a for a in raised if a["severity"] == "alarm" and a is not true
              and a not in crack_indicators]
-    warnings = Counter(f"{a['kind']} ({window_of(soak, a['t_ns'] / 1e9)})" for a in raised
+    warnings = Counter((a["kind"], window_of(soak, a["t_ns"] / 1e9)) for a in raised
                        if a["severity"] != "alarm")
+    false_by = Counter((a["kind"] + (f" tooth {a['tooth']}" if a["tooth"] is not None else ""),
+                        window_of(soak, a["t_ns"] / 1e9)) for a in false)
     # per fault: alerts raised ↑ and cleared ↓ in its window
     for f in rows:
         end_wall = f.t_wall + (f.t_end_mono - f.t_mono)
-        kinds = Counter(f"{a['kind']}{'↓' if a['cleared'] else '↑'}" for a in every.values()
-                        if f.t_wall <= a["t_ns"] / 1e9 < end_wall)
+        inside = [a for a in every.values() if f.t_wall <= a["t_ns"] / 1e9 < end_wall]
+        kinds = Counter(f"{a['kind']}{'↓' if a['cleared'] else '↑'}" for a in inside)
         f.alerts = " ".join(f"{k}×{c}" if c > 1 else k for k, c in sorted(kinds.items()))
+        f.alarms = sum(not a["cleared"] and a["severity"] == "alarm" for a in inside)
+        f.warnings = sum(not a["cleared"] and a["severity"] == "warning" for a in inside)
     by_kind: Counter[tuple[str, str, str]] = Counter()
     for i, a in every.items():
         state = "cleared" if a["cleared"] else a["severity"]
@@ -841,9 +848,23 @@ def build_report(soak: Soak, history: list[dict[str, Any]] | None, history_error
         alerts_lost=lost, history_only=only_stored, history_error=history_error,
         true_alarm=true, true_alarm_in_history=bool(true and true["id"] in stored),
         false_alarms=false, crack_indicator_alarms=crack_indicators,
-        warnings=dict(sorted(warnings.items())), alert_table=alert_table, memory=memory,
+        warnings=by_window(warnings), false_by_kind=by_window(false_by),
+        alert_table=alert_table, memory=memory,
         unexpected_deaths=unexpected, log_errors=errors, leftover_pids=leftover,
         stalls=stalls, error_limit=soak.observer.error_limit, onset_rev=soak.onset_rev)
+
+
+def by_window(counts: Counter[tuple[str, str]]) -> dict[str, dict[str, int]]:
+    out: dict[str, dict[str, int]] = {}
+    for (kind, window), n in sorted(counts.items()):
+        out.setdefault(kind, {})[window] = n
+    return out
+
+
+def windows_text(windows: dict[str, int]) -> str:
+    total = sum(windows.values())
+    return f"×{total} (" + ", ".join(w if n == 1 else f"{w} ×{n}"
+                                     for w, n in windows.items()) + ")"
 
 
 def fmt_s(value: float | None) -> str:
@@ -851,28 +872,30 @@ def fmt_s(value: float | None) -> str:
 
 
 def print_report(r: Report) -> None:
-    rows = []
+    rows, details = [], []
     for f in sorted(r.faults, key=lambda f: f["t_s"]):
+        n = f"#{f['n']}" if f["n"] else "crack"
         if f["skipped"]:
-            rows.append([str(f["n"] or "–"), f"{f['t_s']:.0f}", f["kind"], f["skipped"], "",
-                         "", "", "", ""])
+            rows.append([n, f"{f['t_s']:.0f}", f["kind"], f["skipped"], "", "", "", "", ""])
             continue
-        rows.append([str(f["n"] or "–"), f"{f['t_s']:.0f}", f["kind"], f["detail"],
+        rows.append([n, f"{f['t_s']:.0f}", f["kind"],
                      "–" if f["back_s"] is None else f"{f['back_s']:.1f}",
                      fmt_s(f["recovery_s"]), f["before"], str(f["upsets_later"]),
-                     f["alerts"] or "–"])
-    print(table(rows, ["#", "t s", "fault", "detail", "back s", "recovery s",
-                       "wrong before recovery", "upsets later", "alerts in its window"]))
+                     str(f["alarms"]), str(f["warnings"])])
+        details.append(f"  {n} {f['kind']}: {f['detail']}; alerts {f['alerts'] or 'none'}")
+    print(table(rows, ["#", "t s", "fault", "back s", "recovery s", "wrong before recovery",
+                       "upsets later", "alarms", "warnings"]))
+    print("\n".join(details))
     print(f"\n  converged error ≤ {r.error_limit:.4g} m/s²; crack onset at rev {r.onset_rev} "
           f"of the cracked plant's epoch (tooth {CRACK_TOOTH}, "
           f"{CRACK_SPAN_DEG[0]:g}°–{CRACK_SPAN_DEG[1]:g}°)")
     history = "?" if r.alerts_history is None else str(r.alerts_history)
-    print(f"  alerts: {r.alerts_live} heard live, {history} in the history; lost (live, not "
+    print(f"  alerts: {r.alerts_live} heard live, {history} in the history; LOST (live, not "
           f"in the history): {len(r.alerts_lost)}"
           + (f" {r.alerts_lost}" if r.alerts_lost else "")
           + f"; only in the history: {len(r.history_only)}")
     if r.history_error:
-        print(f"  history FAILED: {r.history_error}")
+        print(f"  history: {r.history_error}")
     if r.true_alarm:
         a = r.true_alarm
         angle = "–" if a["angle_deg"] is None else f"{a['angle_deg']:.1f}°"
@@ -880,14 +903,14 @@ def print_report(r: Report) -> None:
               f"history: {'yes' if r.true_alarm_in_history else 'NO'}")
     else:
         print("  true alarm: MISSING (no tooth_fault alarm in the cracked epoch)")
-    print(f"  false alarms: {len(r.false_alarms)}" + "".join(
-        f"\n    {a['kind']} rev {a['rev']}: {a['message']}" for a in r.false_alarms))
     if r.crack_indicator_alarms:
         print(f"  the crack's indicator alarms: {len(r.crack_indicator_alarms)} ("
               + ", ".join(sorted({a['message'].split(' = ')[0].removeprefix('Indicator ')
                                   for a in r.crack_indicator_alarms})) + ")")
-    print("  warnings (kind, window): " + (", ".join(f"{k} ×{c}" for k, c in
-                                                    r.warnings.items()) or "none"))
+    print(f"  FALSE ALARMS: {len(r.false_alarms)}" + "".join(
+        f"\n    {kind} {windows_text(w)}" for kind, w in r.false_by_kind.items()))
+    print("  warnings raised:" + ("".join(f"\n    {kind} {windows_text(w)}"
+                                         for kind, w in r.warnings.items()) or " none"))
     print(table(r.alert_table, ["alert kind", "raised/cleared", "heard", "count"], "    "))
     print(table([[m["service"], str(m["processes"]),
                   f"{m['first_mb']:.0f} → {m['last_mb']:.0f}",
