@@ -437,26 +437,31 @@ class Soak:
                 return (o.controller is not None and o.controller.mode == "adaptive"
                         and o.controller.rev >= settled and o.metrics_rev >= 0)
 
-        if not self.wait(converging, START_TIMEOUT_S):
-            with o.lock:
-                last = o.controller
-            seen = "no controller state heard" if last is None else (
-                f"its last state: revolution {last.rev}, mode {last.mode}"
-                + (" (diverged)" if last.diverged else ""))
-            self.expect(False, f"the controller was not adaptive at revolution {settled} "
-                        f"within {START_TIMEOUT_S:g} s ({seen}); on a busy machine (up's log: "
-                        f"'plant stalled', watchdog ramps) try later or a lower --speed")
+        self.expect(self.wait(converging, START_TIMEOUT_S), f"the controller was not "
+                    f"adaptive at revolution {settled} within {START_TIMEOUT_S:g} s"
+                    + self.controller_said())
         with o.lock:
             o.reference = []
         self.stop.wait(self.args.reference_s)
         with o.lock:
-            ref, o.reference = o.reference, None
-            self.expect(bool(ref), "no controller state in the reference window")
-            o.error_limit = self.args.error_factor * float(np.median(ref))
+            ref, o.reference, last = o.reference, None, o.controller
+        self.expect(bool(ref) and last is not None and last.mode == "adaptive",
+                    "the controller left adaptive control in the reference window"
+                    + self.controller_said())
+        o.error_limit = self.args.error_factor * float(np.median(ref))
         log.info("converged error: %.4g m/s² (%g × the median of %d revolutions)",
                  o.error_limit, self.args.error_factor, len(ref or []))
         self.t0 = time.monotonic()
         self.timeline = Timeline(o, self.children, self.args.tick_s)
+
+    def controller_said(self) -> str:
+        with self.observer.lock:
+            last = self.observer.controller
+        said = "no controller state heard" if last is None else (
+            f"its last state: revolution {last.rev}, mode {last.mode}"
+            + (", diverged" if last.diverged else ""))
+        return (f" ({said}); on a busy machine (up's log: 'plant stalled', watchdog ramps) "
+                f"try later or a lower --speed")
 
     def expect(self, ok: bool, failure: str) -> None:
         if self.stop.is_set():
