@@ -134,6 +134,7 @@ START_TIMEOUT_S = 120.0
 BACK_TIMEOUT_S = 60.0  # a killed service's new process on the bus
 STORE_FS_BYTES = 8 * 1024 * 1024
 RSS_EVERY_S = 5.0
+PROCESS_START_S = 10.0  # a process's memory while it starts is not its growth
 PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 1e6
 CFG = config_mod.Config()
 CRACK_SPAN_DEG = (CFG.stiffness.crack_start_deg, CFG.stiffness.crack_end_deg)
@@ -743,10 +744,13 @@ def summarize(soak: Soak, history: list[dict[str, Any]] | None, history_error: s
     for service in ("router", *SERVICES):
         runs = sorted((s for name, s in timeline.rss.values() if name == service and s),
                       key=lambda s: s[0][0])
-        if runs:
-            longest = max(runs, key=lambda s: s[-1][0] - s[0][0])
+        if runs:  # a process's own growth: from its first sample 10 s after its start
+            grown = [[x for x in s if x[0] >= s[0][0] + PROCESS_START_S] or s[-1:]
+                     for s in runs]
+            longest = max(grown, key=lambda s: s[-1][0] - s[0][0])
             memory.append({"child": service, "processes": len(runs),
                            "first_mb": runs[0][0][1], "last_mb": runs[-1][-1][1],
+                           "peak_mb": max(mb for s in runs for _, mb in s),
                            "longest_mb": (longest[0][1], longest[-1][1]),
                            "longest_min": (longest[-1][0] - longest[0][0]) / 60,
                            "samples": [[round(t - soak.t0, 1), round(mb, 1)]
@@ -824,9 +828,9 @@ def print_report(r: dict[str, Any]) -> None:
     print(table([[*key, str(n)] for key, n in r["alert_counts"]],
                 ["alert kind", "raised/cleared", "heard", "count"], "    "))
     print(table([[m["child"], str(m["processes"]), f"{m['first_mb']:.0f} → {m['last_mb']:.0f}",
-                  "{:.0f} → {:.0f}".format(*m["longest_mb"]), f"{m['longest_min']:.1f}"]
-                 for m in r["memory"]],
-                ["child", "processes", "RSS MB first → last", "longest process MB",
+                  f"{m['peak_mb']:.0f}", "{:.0f} → {:.0f}".format(*m["longest_mb"]),
+                  f"{m['longest_min']:.1f}"] for m in r["memory"]],
+                ["child", "processes", "RSS MB first → last", "peak", "longest process MB",
                  "over min"], "    "))
     print("  deaths up logged that the bench did not cause: " + (", ".join(
         f"{s} ×{c}" for s, c in r["unexpected_deaths"].items()) or "none"))
