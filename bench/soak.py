@@ -56,10 +56,11 @@ later`` counts disturbances after the recovery inside the window.
 Totals: alerts lost (every alert heard live on ``monitor/alerts`` must be in ``meshguard alerts
 --history`` at the end, goal 0; those only in the history were published while the bench's
 session was cut off), the true alarm and whether the history has it, false alarms (goal 0),
-warnings, every child's resident memory (first sample → last, MB, per service across its
-restarts, and its longest-lived process's own growth), deaths ``up`` logged that the bench
-did not cause, errors in ``up``'s log and the machine's stalls (``time.sleep(1 ms)``
-overshoot in a thread here, bench/stall_probe.py).
+warnings, every child's resident memory (sampled every 5 s: per service across its
+restarts first → last and the peak, MB, and its longest-lived process's own growth from 10 s
+after its start), deaths ``up`` logged that the bench did not cause, errors in ``up``'s log
+and the machine's stalls (``time.sleep(1 ms)`` overshoot in a thread here,
+bench/stall_probe.py).
 
     .venv/bin/python bench/soak.py [--duration-s 3600] [--fault-every-s 180] [--speed 10]
         [--check-s 60] [--json FILE] [--keep DIR]
