@@ -15,9 +15,8 @@ addressed in another stream is refused (``stream``). When the sensor node has ru
 to zero over the next revolution and then sends zero drives every revolution until commands
 return, flagged ``watchdog`` (an alert, through the monitor) only when that took a non-zero
 drive away: with control off, or on a replay whose commands are zero, nothing moves and
-nothing is said. While two sensor streams are live at once (``sensor_conflict``) no one can
-tell which is the gear: every command is driven as zero (within the slew limit) until one is
-left.
+nothing is said. While two sensor streams are live at once (``sensor_conflict``) no one can tell which
+is the gear: every command is driven as zero (within the slew limit) until one is left.
 """
 
 from __future__ import annotations
