@@ -250,51 +250,6 @@ def test_the_allocator_answers_a_command_with_a_drive(make_bus: BusFactory,
     assert not thread.is_alive()
 
 
-@pytest.mark.parametrize(("amplitude_n", "said"), [(100.0, True), (0.0, False)])
-def test_the_allocators_watchdog_says_so_only_when_it_takes_a_drive_away(
-        make_bus: BusFactory, stop: threading.Event, amplitude_n: float, said: bool) -> None:
-    """Commands stop: the drive is ramped to zero and zero from then on, flagged ``watchdog``
-    when a non-zero drive was taken away; a zero drive held (control off, a replay) going on
-    as zero is no event, so it raises no alert."""
-    cfg = override(Config(), gear={"samples_per_rev": 16}, controller={"orders": (2,)})
-    sensor, controller = make_bus("plant"), make_bus("controller")
-    allocator_bus, watcher = make_bus("allocator"), make_bus("dashboard")
-    drives = Inbox("test-drives", maxsize=1000)
-    watcher.subscribe(keys.ACTUATOR_DRIVE, drives)
-    node = AllocatorNode(cfg, allocator_bus)
-    thread = threading.Thread(target=node.run, args=(stop,))
-    thread.start()
-    try:
-        until(lambda: any(s == "allocator" for s, _ in controller.alive()))
-        connected(allocator_bus, watcher)
-        controller.publisher(keys.CONTROL_COMMAND, control=True).send(
-            ControlCommand, apply_from_rev=0, orders=(2,), w_n=np.array([amplitude_n]),
-            v_n=np.array([0.0]), mode="fixed")
-        seen: dict[int, ActuatorDrive] = {}
-
-        def drives_up_to(rev: int) -> bool:
-            for item in drives.drain():
-                drive = drives.decode(item, ActuatorDrive)
-                if drive is not None:
-                    seen[drive.rev] = drive
-            return max(seen, default=-1) >= rev
-        until(lambda: drives_up_to(0))
-        connected(sensor, allocator_bus)
-        blocks = sensor.publisher(keys.SENSOR_ACCEL, control=False)
-        timeout = cfg.allocator.watchdog_revs
-        for i in range(timeout + 4):
-            blocks.send(SampleBlock, first_index=16 * i, fs_hz=160.0, samples_per_rev=16,
-                        angle_rad=0.0, samples=np.ones((3, 16)))
-        until(lambda: drives_up_to(timeout + 2))
-    finally:
-        stop.set()
-        thread.join(timeout=TIMEOUT_S)
-    assert (np.abs(seen[0].forces).max() > 0) == said and not seen[0].watchdog
-    after = [seen[r] for r in sorted(seen) if r > 0]
-    assert after and all(np.all(d.forces[:, -1] == 0) for d in after)  # ramped, then zero
-    assert all(d.watchdog == said for d in after)
-
-
 # ---------------------------------------------------------------------------------------------
 # Message trust (issue 7): attacks that land in the bus layer, on both buses.
 

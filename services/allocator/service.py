@@ -13,9 +13,7 @@ own (common/control/watchdog.py); a block that jumps inside its stream is reject
 addressed in another stream is refused (``stream``). When the sensor node has run
 ``watchdog_revs`` revolutions past the last one a valid command addressed, it ramps the drive
 to zero over the next revolution and then sends zero drives every revolution until commands
-return, flagged ``watchdog`` (an alert, through the monitor) only when that took a non-zero
-drive away: with control off, or on a replay whose commands are zero, nothing moves and
-nothing is said. While two sensor streams are live at once (``sensor_conflict``) no one can tell which
+return. While two sensor streams are live at once (``sensor_conflict``) no one can tell which
 is the gear: every command is driven as zero (within the slew limit) until one is left.
 """
 
@@ -69,7 +67,6 @@ class AllocatorNode:
         self.watch = WatchdogState()
         self.stale = 0
         self.conflict = False  # logged when it changes
-        self.took_drive = False  # the watchdog's safe state took a non-zero drive away
         bus.add_counters(self.clock.clock_counters)
 
     # -- commands ------------------------------------------------------------------------
@@ -141,17 +138,13 @@ class AllocatorNode:
         if action is None:
             return
         if action.kind == "ramp":
-            # said only when it moves the actuators: a zero drive held (control off, a replay
-            # without actuators) going on as zero is no event
-            self.took_drive = bool(np.any(self.last_drive))
-            log.log(logging.WARNING if self.took_drive else logging.INFO,
-                    "watchdog: no fresh command for ≥ %d sensor revolutions (the last "
-                    "addressed rev %s); ramping the drive to zero over rev %d",
-                    self.watchdog.timeout_revs, self.watch.last_commanded, action.rev)
+            log.warning("watchdog: no fresh command for ≥ %d sensor revolutions (the last "
+                        "addressed rev %s); ramping the drive to zero over rev %d",
+                        self.watchdog.timeout_revs, self.watch.last_commanded, action.rev)
             forces = allocation.ramp_to_zero(self.last_drive)
         else:
             forces = np.zeros((3, self.spr))
-        self._publish(action.rev, forces, -1, clipped=False, watchdog=self.took_drive)
+        self._publish(action.rev, forces, -1, clipped=False, watchdog=True)
 
     def read_clock(self) -> None:
         """Take the blocks waiting for the clock."""
