@@ -37,6 +37,21 @@ def test_a_drive_step_is_the_peak_force_change_over_the_force_ratio() -> None:
     assert h.clipped(EPOCH, 4) and not h.clipped(EPOCH, 3) and not h.clipped(EPOCH, 5)
 
 
+def test_a_watchdog_ramp_is_a_step_of_the_whole_drive_held() -> None:
+    """The allocator's watchdog ramps the held drive to zero within one revolution, whose peak
+    is still the held drive's: its step is that drive, not the (near zero) change of peak."""
+    h = (DriveHistory(force_ratio=0.5).add(EPOCH, 3, peak_force_n=120.0, clipped=False)
+         .add(EPOCH, 4, peak_force_n=120.0, clipped=False, ramped=True)
+         .add(EPOCH, 5, peak_force_n=0.0, clipped=False, ramped=True))
+    assert h.step_n(EPOCH, 4) == pytest.approx(120.0 / 0.5)
+    assert h.step_n(EPOCH, 5) == pytest.approx(120.0 / 0.5)  # from the ramp's held peak
+    h = h.add(EPOCH, 6, peak_force_n=0.0, clipped=False, ramped=True)
+    assert h.step_n(EPOCH, 6) == 0.0  # zero held: nothing moves
+    alone = DriveHistory(force_ratio=1.0).add(EPOCH, 9, peak_force_n=7.0, clipped=False,
+                                               ramped=True)
+    assert alone.step_n(EPOCH, 9) == 7.0  # the revolution before unknown
+
+
 def test_drives_count_in_their_own_stream_or_the_one_not_yet_named() -> None:
     h = (DriveHistory(force_ratio=1.0).add(0, 0, peak_force_n=0.0, clipped=False)
          .add(EPOCH, 1, peak_force_n=5.0, clipped=False)

@@ -356,7 +356,8 @@ class MonitorPipeline:
         and the saturation that suspend tooth-fault judgement) and its ``clipped`` and
         ``watchdog`` flags."""
         state = replace(state, drives=state.drives.add(
-            s.stream_epoch, s.rev, peak_force_n=s.peak_force_n, clipped=s.clipped))
+            s.stream_epoch, s.rev, peak_force_n=s.peak_force_n, clipped=s.clipped,
+            ramped=s.watchdog))
         flags, clipped = state.flags.update("actuator_saturation", s.clipped)
         flags, watchdog = flags.update("watchdog", s.watchdog)
         alerts = []

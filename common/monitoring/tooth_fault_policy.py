@@ -113,11 +113,13 @@ class CommandHistory:
 
 @dataclass(frozen=True)
 class DriveRecord:
-    """What the allocator drove over one revolution: the peak actuator force (N) and whether
-    the force or slew limits clipped it."""
+    """What the allocator drove over one revolution: the peak actuator force (N), whether the
+    force or slew limits clipped it and whether its watchdog ramped it (from the drive held
+    to zero within the revolution)."""
 
     peak_force_n: float
     clipped: bool
+    ramped: bool = False
 
 
 @dataclass(frozen=True)
@@ -141,11 +143,12 @@ class DriveHistory:
             raise ValueError(f"Parameter force_ratio={self.force_ratio!r} is not a finite "
                              "number > 0!")
 
-    def add(self, stream_epoch: int, rev: int, *, peak_force_n: float, clipped: bool
-            ) -> DriveHistory:
+    def add(self, stream_epoch: int, rev: int, *, peak_force_n: float, clipped: bool,
+            ramped: bool = False) -> DriveHistory:
         """With the drive for revolution ``rev`` of sensor stream ``stream_epoch`` (0: before
         the allocator knew the stream); the oldest beyond ``memory_revs`` forgotten."""
-        drives = {**self.drives, (stream_epoch, rev): DriveRecord(peak_force_n, clipped)}
+        drives = {**self.drives,
+                  (stream_epoch, rev): DriveRecord(peak_force_n, clipped, ramped)}
         for key in list(drives)[:max(0, len(drives) - self.memory_revs)]:
             del drives[key]
         return replace(self, drives=drives)
@@ -158,8 +161,13 @@ class DriveHistory:
 
     def step_n(self, stream_epoch: int | None, rev: int) -> float:
         """``|peak(rev) − peak(rev − 1)| / force_ratio`` (N): the least command step that
-        drive change means (class docstring); 0 if either drive is unknown."""
+        drive change means (class docstring); 0 if either drive is unknown. A revolution the
+        watchdog ramped goes from the drive held to zero within it (its peak is the held
+        drive's): its step is that whole drive."""
         now, before = self.at(stream_epoch, rev), self.at(stream_epoch, rev - 1)
+        if now is not None and now.ramped:
+            held = max(now.peak_force_n, 0.0 if before is None else before.peak_force_n)
+            return held / self.force_ratio
         if now is None or before is None:
             return 0.0
         return abs(now.peak_force_n - before.peak_force_n) / self.force_ratio
