@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -178,3 +179,82 @@ def test_a_window_of_several_revolutions_averages_the_noise() -> None:
 def test_window_must_be_whole_revolutions() -> None:
     with pytest.raises(ConfigError, match="whole number of revolutions"):
         override(Config(), monitor={"window_samples": 700})
+
+
+# --- closed forms and boundaries of the evidence ---------------------------------------------
+
+@pytest.mark.parametrize("zeta", [0.0, 0.003, 0.03])
+def test_step_ringing_rms_is_the_rms_of_the_decaying_ringing(zeta: float) -> None:
+    """The closed form against the rms of x'' = (ΔF/m) e^{−ζω_n t} cos ω_d t sampled finely
+    over one revolution (the report's mesh: m = 12 kg, ω_n = √(k0/m), 600 RPM)."""
+    step, mass, revolution = 40.0, 12.0, 0.1
+    omega_n = math.sqrt(5e8 / mass)
+    t = np.linspace(0.0, revolution, 2_000_001)
+    ringing = (step / mass * np.exp(-zeta * omega_n * t)
+               * np.cos(omega_n * math.sqrt(1 - zeta**2) * t))
+    numerical = math.sqrt(float(np.mean(ringing**2)))
+    closed = fd.step_ringing_rms(step, mass_kg=mass, damping_ratio=zeta,
+                                 natural_rad_per_s=omega_n, revolution_s=revolution)
+    assert closed == pytest.approx(numerical, rel=0.03)
+
+
+def test_step_ringing_rms_limits() -> None:
+    # undamped: cos² averages to ½; well damped: (ΔF/m)² / (4ζω_n T)
+    assert fd.step_ringing_rms(6.0, mass_kg=2.0, damping_ratio=0.0, natural_rad_per_s=1e3,
+                               revolution_s=0.1) == pytest.approx(3.0 / math.sqrt(2), rel=1e-12)
+    assert fd.step_ringing_rms(6.0, mass_kg=2.0, damping_ratio=0.5, natural_rad_per_s=1e3,
+                               revolution_s=0.1) == pytest.approx(
+                                   3.0 / math.sqrt(4 * 0.5 * 1e3 * 0.1), rel=1e-12)
+
+
+def test_ringing_decay_is_the_power_decay_per_step() -> None:
+    # power of e^{−ζω_n t} ringing: e^{−2ζω_n t}; after 1/(2ζω_n) it has fallen by e
+    assert fd.ringing_decay(0.05, 200.0, 1 / (2 * 0.05 * 200.0)) == pytest.approx(math.exp(-1))
+    assert fd.ringing_decay(0.0, 200.0, 1.0) == 1.0
+
+
+def test_the_older_baseline_keys_are_read() -> None:
+    old = json.dumps({"residual_rms_m_per_s2": 0.2, "spread_m_per_s2": 0.03, "revs": 7})
+    assert fd.Baseline.from_json(old) == fd.Baseline(0.2, 0.03, 7)
+
+
+def test_evidence_needs_each_threshold_strictly_exceeded() -> None:
+    base = fd.Baseline(1.0, 0.25, 10)  # dyadic numbers: the thresholds are exact
+    # expected + σ·spread = 1.5: reaching it is not enough, nor is 1.25 (expected − σ·spread
+    # would be 0.5)
+    assert not base.exceeds(1.5, sigma=2.0, factor=1.0, floor=0.0)
+    assert not base.exceeds(1.25, sigma=2.0, factor=0.5, floor=0.0)
+    assert base.exceeds(1.5 + 2**-20, sigma=2.0, factor=1.0, floor=0.0)
+    # factor·expected = 2 (factor/expected would be 0.5)
+    assert not base.exceeds(2.0, sigma=0.0, factor=2.0, floor=0.0)
+    assert base.exceeds(2.0 + 2**-20, sigma=0.0, factor=2.0, floor=0.0)
+    high = fd.Baseline(2.0, 0.0, 10)
+    assert not high.exceeds(2.5, sigma=0.0, factor=1.5, floor=0.0)  # 2.5 < 1.5·2
+    # the floor
+    assert not base.exceeds(3.0, sigma=0.0, factor=1.0, floor=3.0)
+    assert base.exceeds(3.0, sigma=0.0, factor=1.0, floor=3.0 - 2**-20)
+
+
+def test_a_known_vibration_adds_in_quadrature() -> None:
+    base = fd.Baseline(3.0, 0.0, 10)
+    # expected = hypot(3, 4) = 5 with a known 4 m/s² rms, 3 without (the default)
+    assert base.exceeds(4.0, sigma=0.0, factor=1.0, floor=0.0)
+    assert not base.exceeds(4.0, sigma=0.0, factor=1.0, floor=0.0, known_rms=4.0)
+    assert not base.exceeds(5.0, sigma=0.0, factor=1.0, floor=0.0, known_rms=4.0)
+    assert base.exceeds(5.0 + 2**-20, sigma=0.0, factor=1.0, floor=0.0, known_rms=4.0)
+    quiet = fd.Baseline(0.0, 0.0, 10)
+    assert quiet.exceeds(0.5, sigma=0.0, factor=0.0, floor=0.0)  # default: no known vibration
+
+
+def test_hysteresis_clears_back_to_the_initial_state_and_raises_again() -> None:
+    h = fd.Hysteresis(clear_revs=2)
+    h, _ = h.update(True)
+    h, _ = h.update(False)
+    assert h == fd.Hysteresis(clear_revs=2, active=True, quiet=1)
+    h, change = h.update(False)
+    assert change == "clear"
+    assert h == fd.Hysteresis(clear_revs=2)  # the explicit state is the fresh one again
+    h, change = h.update(False)
+    assert change is None and h == fd.Hysteresis(clear_revs=2)
+    h, change = h.update(True)
+    assert change == "raise"
