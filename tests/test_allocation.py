@@ -241,3 +241,80 @@ def test_ramp_to_zero_ends_exactly_at_zero(rng: np.random.Generator) -> None:
     assert np.all(ramped[:, -1] == 0.0)
     np.testing.assert_allclose(ramped[:, 256], forces[:, 256] * (1 - 256 / 511))
     assert np.all(np.abs(ramped) <= np.abs(forces))
+
+
+# --- validation boundaries and precision ------------------------------------------------------
+
+@pytest.mark.parametrize(("geometry", "message"), [
+    ({"r": 0.0}, "actuator radius"),
+    ({"r0": 0.0}, "pitch radius"),
+    ({"phi": math.pi / 2}, "pressure angle"),
+    ({"phi": -1e-9}, "pressure angle"),
+])
+def test_geometry_boundaries_are_refused(geometry: dict[str, float], message: str) -> None:
+    bad = {**GEOMETRY, **geometry}
+    forces = np.ones((3, 2))
+    for call in (lambda: actuator_forces(1.0, 0.0, **bad),
+                 lambda: equilibrium_residuals(forces, 1.0, 0.0, **bad),
+                 lambda: equivalent_secondary_force(forces, 0.0, **bad),
+                 lambda: max_force_ratio(**bad)):
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
+def test_a_steep_pressure_angle_below_90_degrees_is_allowed() -> None:
+    # φ in [0, π/2): 60° and 85° are geometry, if unusual ones; φ = 0 too
+    for phi in (math.radians(60), math.radians(85), 0.0):
+        geometry = {**GEOMETRY, "phi": phi}
+        assert max_force_ratio(**geometry) == pytest.approx((2 + 1.5 * math.cos(phi)) / 3)
+        forces = actuator_forces(1.0, 0.3, **geometry)
+        assert np.max(np.abs(equilibrium_residuals(forces, 1.0, 0.3, **geometry))) < 1e-12
+
+
+def test_forces_need_one_row_per_actuator() -> None:
+    for call in (lambda f: equilibrium_residuals(f, 1.0, 0.0, **GEOMETRY),
+                 lambda f: equivalent_secondary_force(f, 0.0, **GEOMETRY)):
+        with pytest.raises(ValueError, match="one row per actuator"):
+            call(np.ones((2, 5)))
+        with pytest.raises(ValueError, match="one row per actuator"):
+            call(np.float64(1.0))
+
+
+def test_a_single_sample_of_forces_is_a_vector_of_three() -> None:
+    forces = actuator_forces(50.0, 1.1, **GEOMETRY)
+    assert forces.shape == (3,)
+    f_eff, fx, fy = equivalent_secondary_force(forces, 1.1, **GEOMETRY)
+    assert f_eff.shape == () and float(f_eff) == pytest.approx(50.0, rel=1e-12)
+    column = equivalent_secondary_force(forces[:, None], [1.1], **GEOMETRY)
+    np.testing.assert_allclose([f_eff, fx, fy], np.array(column)[:, 0], rtol=1e-15)
+    residuals = equilibrium_residuals(forces, 50.0, 1.1, **GEOMETRY)
+    assert residuals.shape == (3,) and np.max(np.abs(residuals)) < 1e-11
+
+
+def test_single_precision_input_is_computed_in_double(rng: np.random.Generator) -> None:
+    """float32 samples (a DAQ's) are widened first: the results are those of the same values
+    in float64, not float32 arithmetic (which would be ~1e-7 off)."""
+    theta = rng.uniform(0, 2 * np.pi, 400).astype(np.float32)
+    delta_f = rng.normal(0, 100, 400).astype(np.float32)
+    wide_theta, wide_df = theta.astype(np.float64), delta_f.astype(np.float64)
+    forces = actuator_forces(delta_f, theta, **GEOMETRY)
+    assert forces.dtype == np.float64
+    np.testing.assert_array_equal(forces, actuator_forces(wide_df, wide_theta, **GEOMETRY))
+    narrow = forces.astype(np.float32)
+    wide = narrow.astype(np.float64)
+    for got, expected in zip(equivalent_secondary_force(narrow, theta, **GEOMETRY),
+                             equivalent_secondary_force(wide, wide_theta, **GEOMETRY),
+                             strict=True):
+        np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(equilibrium_residuals(narrow, delta_f, theta, **GEOMETRY),
+                                  equilibrium_residuals(wide, wide_df, wide_theta, **GEOMETRY))
+    np.testing.assert_array_equal(allocation_matrix(theta, 0.1),
+                                  allocation_matrix(wide_theta, 0.1))
+
+
+def test_ramp_needs_three_rows_of_at_least_two_samples() -> None:
+    np.testing.assert_array_equal(ramp_to_zero(np.full((3, 2), 4.0)),
+                                  [[4.0, 0.0], [4.0, 0.0], [4.0, 0.0]])
+    for shape in [(2, 10), (4, 10), (3, 1), (3,), (1, 3, 4)]:
+        with pytest.raises(ValueError, match="n >= 2"):
+            ramp_to_zero(np.ones(shape))

@@ -415,3 +415,124 @@ def test_controller_validates_its_configuration() -> None:
         ctl.initial_state([1.0, 0.0, 1.0])
     with pytest.raises(ValueError, match="error_coeffs"):
         ctl.update(ctl.initial_state(G_TRUE), np.zeros(2))
+
+
+# --- boundaries, the RLS closed form and the state's documented types ----------------------
+
+def test_default_revolution_is_512_samples() -> None:
+    c = np.array([0.5 - 1.0j, 2.0 + 0j, -0.25j])
+    np.testing.assert_allclose(revolution_coefficients(harmonic_waveform(c, ORDERS, THETA),
+                                                       ORDERS), c, atol=1e-13)
+
+
+def test_costs_of_integer_and_single_precision_samples_are_exact() -> None:
+    # ADC counts (int16) squared overflow int16; complex64 coefficients lose digits when
+    # squared and summed in single precision: both are computed in double.
+    counts = np.array([200, -200, 30000, -1], dtype=np.int16)
+    assert revolution_cost(counts) == (2 * 200**2 + 30000**2 + 1) / 4
+    coeffs = (np.random.default_rng(8).standard_normal(1000)
+              + 1j * np.random.default_rng(9).standard_normal(1000)).astype(np.complex64)
+    exact = 0.5 * float(np.sum(np.abs(coeffs.astype(np.complex128)) ** 2))
+    assert approximate_cost(coeffs) == pytest.approx(exact, rel=1e-13)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"orders": (0,)}, "orders"),
+    ({"orders": (16.5,)}, "orders"),
+    ({"orders": (16, -3)}, "orders"),
+    ({"step_size": -0.1}, "step_size"),
+    ({"leakage": -1e-3}, "leakage"),
+    ({"delay_revs": -1}, "delay_revs"),
+    ({"delay_revs": 1.0}, "delay_revs"),
+    ({"forgetting": 0.0}, "forgetting"),
+    ({"forgetting": 1.5}, "forgetting"),
+    ({"min_excitation": -1e-9}, "min_excitation"),
+    ({"initial_covariance": 0.0}, "initial_covariance"),
+])
+def test_controller_configuration_boundaries_are_refused(kwargs: dict[str, Any],
+                                                         message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        HarmonicController(**{"orders": ORDERS, **kwargs})
+
+
+def test_controller_configuration_boundaries_are_allowed() -> None:
+    # the closed ends of [0, 2], (0, 1], >= 1 and > 0 are valid configurations
+    for kwargs in [{"orders": (1,)}, {"step_size": 2.0}, {"step_size": 0.0},
+                   {"forgetting": 1.0}, {"initial_covariance": 0.5}, {"delay_revs": 0},
+                   {"orders": (np.int64(16),)}]:
+        HarmonicController(**{"orders": ORDERS, **kwargs})
+
+
+def test_path_estimate_must_be_non_zero_but_may_be_one() -> None:
+    ctl = HarmonicController(orders=ORDERS)
+    assert ctl.initial_state([1.0, 1.0, 1.0]).g_hat.tolist() == [1, 1, 1]
+    for bad in ([0.5, 0.0, 0.5], [1.0, np.inf, 1.0], [1.0, 1.0]):
+        with pytest.raises(ValueError, match="g_hat"):
+            ctl.initial_state(bad)
+
+
+def test_state_arrays_are_complex_whatever_the_input() -> None:
+    """The state's documented types (complex commands, Ĝ and errors, a bool flag) hold from
+    real or integer input: a consumer may serialise or compare them as such."""
+    ctl = HarmonicController(orders=(16, 32), delay_revs=2)
+    state = ctl.initial_state([2, 1])  # integers
+    for array in (state.pending, state.g_hat, state.last_applied, state.command):
+        assert array.dtype == np.complex128
+    assert state.pending.shape == (3, 2) and not np.any(state.pending)
+    assert not np.any(state.last_applied) and state.last_error is None
+    np.testing.assert_array_equal(state.covariance, [1e6, 1e6])
+    assert state.frozen is False
+    state = ctl.update(state, [1.0, -2.0])  # real error coefficients
+    assert state.last_error is not None and state.last_error.dtype == np.complex128
+    assert state.pending.dtype == np.complex128 and state.frozen is False
+    assert ctl.safe(state).frozen is True
+
+
+def _one_identification_step(g_true: complex, min_excitation: float,
+                             covariance: float = 2.0**60) -> complex:
+    """Ĝ after the first RLS step: Ĝ0 = 2, μ = 1 and E0 = 2 make the first command −1."""
+    ctl = HarmonicController(orders=(16,), step_size=1.0, delay_revs=0, identify=True,
+                             forgetting=1.0, min_excitation=min_excitation,
+                             initial_covariance=covariance)
+    d = np.array([2.0 + 0j])
+    state = ctl.initial_state([2.0])
+    state = ctl.update(state, d)  # no command yet: E0 = D
+    np.testing.assert_array_equal(state.applied, [-1.0])
+    state = ctl.update(state, g_true * state.applied + d)  # ΔC = −1, ΔE = −G
+    return complex(state.g_hat[0])
+
+
+@pytest.mark.parametrize("g_true", [1.0, 0.5, -3.0, 1j, 0.25 - 2j])
+def test_first_rls_step_from_a_diffuse_prior_is_the_ratio_of_the_changes(g_true: complex
+                                                                         ) -> None:
+    # With λ = 1 and P → ∞ the first step is ΔE/ΔC = G exactly (G = 1 is not special).
+    assert _one_identification_step(g_true, 0.0) == pytest.approx(g_true, rel=1e-15)
+
+
+def test_rls_skips_a_change_at_the_excitation_threshold() -> None:
+    # |Ĝ ΔC| = |2 · (−1)| = 2: at the threshold it is skipped, just above it is used
+    assert _one_identification_step(0.5, 2.0) == 2.0
+    assert _one_identification_step(0.5, 2.0 - 1e-9) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"rise_revs": 0}, "rise_revs"), ({"limit_revs": 0}, "limit_revs"),
+    ({"rise_revs": 2.0}, "rise_revs"), ({"rise_ratio": 1.0}, "rise_ratio"),
+    ({"cost_floor": -1.0}, "cost_floor"),
+])
+def test_detector_configuration_boundaries(kwargs: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        DivergenceDetector(**kwargs)
+    DivergenceDetector(rise_revs=1, limit_revs=1, rise_ratio=1.0 + 1e-9, cost_floor=0.0)
+
+
+def test_a_cost_at_the_floor_or_at_the_ratio_is_not_rising() -> None:
+    det = DivergenceDetector(rise_revs=1, rise_ratio=2.0, cost_floor=1.0)
+    start = det.update(det.reset(), 0.25, at_limit=False)
+    assert not det.update(start, 1.0, at_limit=False).diverged  # 4× the previous, at the floor
+    assert det.update(start, 1.0 + 1e-9, at_limit=False).diverged
+    start = det.update(det.reset(), 2.0, at_limit=False)
+    assert not det.update(start, 4.0, at_limit=False).diverged  # exactly 2× the previous
+    assert det.update(start, 4.0 + 1e-9, at_limit=False).reason == "rising cost"
+    one = DivergenceDetector(limit_revs=1)
+    assert one.update(one.reset(), 1.0, at_limit=True).reason == "force limit"
