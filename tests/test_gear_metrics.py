@@ -261,3 +261,143 @@ def test_degenerate_ratios_are_nan() -> None:
     assert math.isnan(gm.kurtosis(np.ones(8)))
     assert math.isnan(gm.crest_factor(np.zeros(8)))
     assert math.isnan(gm.na4(np.zeros(8))[0][0])
+
+
+# --------------------------------------------------------------------------------------
+# Boundaries: Nyquist, low orders, odd lengths, the envelope band
+# --------------------------------------------------------------------------------------
+def test_mesh_harmonic_at_the_nyquist_order_counts_once() -> None:
+    """An even TSA's Nyquist bin is real: ``A cos(N/2 θ)`` has ``|X| = A·N``, not ``A·N/2``."""
+    x = np.cos(TEETH * THETA) + 0.5 * np.cos(SPR // 2 * THETA)  # order 256 = 16·16
+    assert gm.fm0(x, teeth=TEETH) == pytest.approx(np.ptp(x) / 1.5, rel=1e-12)
+    # the mesh order itself may be the Nyquist order
+    n = 64
+    alternating = np.cos(np.pi * np.arange(n))
+    assert gm.fm0(alternating, teeth=n // 2) == pytest.approx(2.0, rel=1e-12)
+
+
+def test_sideband_level_factor_reads_each_sideband() -> None:
+    # unequal sidebands: (P_{N−1} + P_{N+1}) / std
+    x = np.cos(TEETH * THETA) + 0.3 * np.cos((TEETH - 1) * THETA) + 0.1 * np.cos(
+        (TEETH + 1) * THETA)
+    std = math.sqrt((1 + 0.09 + 0.01) / 2)
+    assert gm.sideband_level_factor(x, teeth=TEETH) == pytest.approx(0.4 / std, rel=1e-12)
+    # lower sideband at order 1 (a two-tooth gear): a one-sided amplitude like any other
+    y = np.cos(2 * THETA) + 0.2 * np.cos(THETA) + 0.1 * np.cos(3 * THETA)
+    std = math.sqrt((1 + 0.04 + 0.01) / 2)
+    assert gm.sideband_level_factor(y, teeth=2) == pytest.approx(0.3 / std, rel=1e-12)
+    # upper sideband at the Nyquist order of a 64-sample TSA
+    n = 64
+    theta = 2 * np.pi * np.arange(n) / n
+    z = np.cos(31 * theta) + 0.2 * np.cos(30 * theta) + 0.1 * np.cos(32 * theta)
+    std = math.sqrt(0.5 + 0.02 + 0.01)  # the Nyquist tone cos(πk) has mean square 1·0.1²
+    assert gm.sideband_level_factor(z, teeth=31) == pytest.approx(0.3 / std, rel=1e-12)
+
+
+def test_odd_length_tsa_keeps_its_length() -> None:
+    n = 511
+    theta = 2 * np.pi * np.arange(n) / n
+    x = np.cos(TEETH * theta) + 0.1 * np.cos(40 * theta) + 0.05 * np.sin(TEETH * 3 * theta + 1)
+    regular = gm.regular_signal(x, teeth=TEETH)
+    residual = gm.residual_signal(x, teeth=TEETH)
+    difference = gm.difference_signal(x, teeth=TEETH)
+    assert regular.shape == residual.shape == difference.shape == (n,)
+    np.testing.assert_allclose(regular + residual, x - x.mean(), atol=1e-13)
+    np.testing.assert_allclose(residual, 0.1 * np.cos(40 * theta), atol=1e-13)
+    np.testing.assert_allclose(difference, residual, atol=1e-13)  # 40 is no sideband
+    ci, _ = gm.condition_indicators(x, teeth=TEETH, samples_per_rev=n)
+    assert ci["energy_ratio"] == pytest.approx(gm.rms(0.1 * np.cos(40 * theta))
+                                               / gm.rms(x - 0.1 * np.cos(40 * theta)),
+                                               rel=1e-12)
+
+
+def test_mesh_envelope_band_half_width() -> None:
+    """The band is ``teeth ∓ halfwidth``, by default ``max(1, teeth // 2)``."""
+    b = 0.3
+    # order 23 = 16 + 7 is inside the default band 8..24, order 25 outside it
+    x = np.cos(TEETH * THETA) + b * np.cos(23 * THETA) + 0.2 * np.cos(25 * THETA)
+    expected = np.sqrt(1 + b**2 + 2 * b * np.cos(7 * THETA))  # |1 + b e^{j7θ}|
+    np.testing.assert_allclose(gm.mesh_envelope(x, teeth=TEETH), expected, atol=1e-13)
+    np.testing.assert_allclose(gm.mesh_envelope(x, teeth=TEETH, halfwidth=8), expected,
+                               atol=1e-13)
+    # halfwidth 0: the mesh fundamental alone, a constant envelope
+    np.testing.assert_allclose(gm.mesh_envelope(x, teeth=TEETH, halfwidth=0), 1.0, atol=1e-13)
+    # a three-tooth gear: default half-width 1, band 2..4, so order 5 is left out
+    y = np.cos(3 * THETA) + 0.5 * np.cos(5 * THETA) + b * np.cos(4 * THETA)
+    np.testing.assert_allclose(gm.mesh_envelope(y, teeth=3),
+                               np.sqrt(1 + b**2 + 2 * b * np.cos(THETA)), atol=1e-13)
+
+
+# --------------------------------------------------------------------------------------
+# Input validation: what is accepted, and errors that name the parameter
+# --------------------------------------------------------------------------------------
+def test_integer_and_single_sample_input_is_accepted() -> None:
+    assert gm.rms(np.array([3, -3, 3, -3], dtype=np.int16)) == 3.0
+    assert gm.rms([5.0]) == 5.0
+    assert gm.crest_factor([-2.0]) == 1.0
+    np.testing.assert_array_equal(gm.tsa([1.0, 2.0, 6.0], samples_per_rev=1), [3.0])
+
+
+@pytest.mark.parametrize("bad", [
+    np.array([1.0 + 1j, 2.0]), np.array([]), np.array([True, False]), np.array(["1.0"]),
+])
+def test_signals_must_be_non_empty_real_numbers(bad: np.ndarray) -> None:
+    with pytest.raises(ValueError, match=r"Parameter x must be a non-empty real array|"
+                                         r"Parameter x must contain finite numbers"):
+        gm.rms(bad)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_signals_must_be_finite(value: float) -> None:
+    with pytest.raises(ValueError, match=re.escape("Parameter x must contain finite numbers")):
+        gm.kurtosis(np.array([1.0, value, 2.0]))
+
+
+@pytest.mark.parametrize("teeth", [True, 16.0, np.float64(16)])
+def test_teeth_must_be_a_true_integer(teeth: object) -> None:
+    with pytest.raises(ValueError, match="Parameter teeth="):
+        gm.fm0(_mesh_tone(), teeth=teeth)  # type: ignore[arg-type]
+
+
+def test_validation_errors_name_the_parameter() -> None:
+    x = _mesh_tone()
+    two_d = np.ones((2, SPR))
+    cases = [
+        (lambda: gm.regular_signal(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.residual_signal(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.difference_signal(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.mesh_envelope(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.fm0(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.sideband_level_factor(two_d, teeth=TEETH), "Parameter tsa must be"),
+        (lambda: gm.condition_indicators(two_d, teeth=TEETH, samples_per_rev=SPR),
+         "Parameter tsa must be"),
+        (lambda: gm.rms(two_d), "Parameter x must be"),
+        (lambda: gm.nb4(np.ones((2, 2, 2))), "Parameter envelopes must be"),
+        (lambda: gm.tsa(x, samples_per_rev=0), "Parameter samples_per_rev=0 is not"),
+        (lambda: gm.condition_indicators(x, teeth=TEETH, samples_per_rev=0),
+         "Parameter samples_per_rev=0 is not"),
+        (lambda: gm.regular_signal(x, teeth=TEETH, shaft_harmonics=-1),
+         "Parameter shaft_harmonics=-1 is not"),
+        (lambda: gm.difference_signal(x, teeth=TEETH, shaft_harmonics=-1),
+         "Parameter shaft_harmonics=-1 is not"),
+        (lambda: gm.condition_indicators(x, teeth=TEETH, samples_per_rev=SPR,
+                                         shaft_harmonics=-1),
+         "Parameter shaft_harmonics=-1 is not"),
+        (lambda: gm.condition_indicators(x, teeth=TEETH, samples_per_rev=SPR, sidebands=-1),
+         "Parameter sidebands=-1 is not"),
+        (lambda: gm.mesh_envelope(x, teeth=TEETH, halfwidth=-1),
+         "Parameter halfwidth=-1 is not"),
+        (lambda: gm.tsa(np.ones((2, 3)), samples_per_rev=4),
+         "Parameter x has 3 columns, not samples_per_rev=4"),
+        (lambda: gm.fm0(np.ones(65), teeth=33),
+         "above the Nyquist order 32 of a TSA with 65 samples"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            call()
+
+
+def test_the_mesh_order_may_reach_but_not_pass_the_nyquist_order() -> None:
+    assert gm.fm0(np.cos(np.pi * np.arange(65)), teeth=32) > 0
+    with pytest.raises(ValueError, match="Nyquist"):
+        gm.fm0(np.ones(64), teeth=33)
