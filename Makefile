@@ -49,19 +49,31 @@ bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(PY) bench/control_loop.py --quick
 
 # mutation testing of common/ (pyproject.toml's [tool.mutmut]: which modules, which unit tests);
-# not part of `make test`: ≈ 20 min on 2 cores. `make mutation` resumes an interrupted run;
-# `$(VENV)/bin/mutmut browse` (or `mutmut show NAME`) shows the survivors.
+# not part of `make test`: ≈ 2 h with one worker on a loaded 2-core machine. `make mutation`
+# resumes an interrupted run; MUTMUT_ARGS="--max-children 1" limits the workers, and mutant names
+# select some (MUTMUT_ARGS='"meshguard.common.dsp.gear_metrics.*"'); `$(VENV)/bin/mutmut browse`
+# (or `mutmut show NAME`) shows the survivors. PYTHONPATH is dropped so that `meshguard` can only
+# come from mutants/ (mutmut puts it first on sys.path). The table: per module of common/,
+# score = (killed + timeout) / total; "other" counts no tests, not checked, suspicious, ...
 MUTATION_STAMP := $(VENV)/.mutation-stamp
+MUTMUT_ARGS ?=
 $(MUTATION_STAMP): $(STAMP)
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[test,mutation]'
 	touch $@
 
 mutation: $(MUTATION_STAMP)
-	$(VENV)/bin/mutmut run
-	@echo "per module: killed / timeout / survived / no tests / total"
-	@$(VENV)/bin/mutmut results --all true | awk '{ split($$1, a, "."); m = a[2]; \
-	    n[m]++; s[m " " $$2]++ } END { for (m in n) printf "%-18s %4d %4d %4d %4d %5d\n", m, \
-	    s[m " killed"], s[m " timeout"], s[m " survived"], s[m " no"], n[m] }' | sort
+	env -u PYTHONPATH $(VENV)/bin/mutmut run $(MUTMUT_ARGS)
+	@printf "%-28s %7s %7s %8s %6s %6s %7s\n" module killed timeout survived other total score
+	@env -u PYTHONPATH $(VENV)/bin/mutmut results --all true | awk '{ \
+	    name = $$1; sub(/:$$/, "", name); status = $$0; sub(/^[^:]*: /, "", status); \
+	    n = split(name, part, "."); m = ""; \
+	    for (i = 1; i <= n && part[i] !~ /^x(_|ǁ)/; i++) m = (m == "" ? part[i] : m "." part[i]); \
+	    sub(/^meshguard[.]common[.]/, "", m); total[m]++; \
+	    if (status == "killed" || status == "timeout" || status == "survived") s[m, status]++; \
+	    else s[m, "other"]++ } \
+	  END { for (m in total) printf "%-28s %7d %7d %8d %6d %6d %6.1f%%\n", m, s[m, "killed"], \
+	    s[m, "timeout"], s[m, "survived"], s[m, "other"], total[m], \
+	    100 * (s[m, "killed"] + s[m, "timeout"]) / total[m] }' | sort
 
 clean:
 	rm -rf $(VENV) $(BENCH_VENV) .mypy_cache .pytest_cache .ruff_cache .import_linter_cache mutants
