@@ -318,3 +318,51 @@ def test_ramp_needs_three_rows_of_at_least_two_samples() -> None:
     for shape in [(2, 10), (4, 10), (3, 1), (3,), (1, 3, 4)]:
         with pytest.raises(ValueError, match="n >= 2"):
             ramp_to_zero(np.ones(shape))
+
+
+def test_waveform_coefficients_and_orders_must_pair_up() -> None:
+    with pytest.raises(ValueError, match="w_n - j v_n"):
+        harmonic_waveform([1.0, 2.0, 3.0], [16, 32], np.linspace(0, 1, 5))
+
+
+def test_limits_outside_the_amplitude_limit_the_amplitude_wins() -> None:
+    # the previous drive ended beyond ±max (e.g. the limit was lowered): the slew limit would
+    # keep the first samples out there, the amplitude limit brings them in at once
+    previous_last = np.array([-20.0, 20.0, 0.0])
+    limited, clipped, info = apply_limits(np.zeros((3, 6)), max_force_n=10.0,
+                                          max_slew_n_per_s=2.0, fs=1.0,
+                                          previous_last=previous_last)
+    assert clipped
+    assert np.all(np.abs(limited) <= 10.0)
+    # slewing from −20 at 2 N/sample: −18, …, −10, −8, clipped to −10 until it is inside
+    np.testing.assert_array_equal(limited[0], [-10.0, -10.0, -10.0, -10.0, -10.0, -8.0])
+    np.testing.assert_array_equal(limited[1], [10.0, 10.0, 10.0, 10.0, 10.0, 8.0])
+    np.testing.assert_array_equal(limited[2], np.zeros(6))
+    assert info.slew_limited.tolist() == [6, 6, 0]
+
+
+def test_limits_of_an_empty_drive_and_their_types() -> None:
+    limited, clipped, info = apply_limits(np.zeros((3, 0)), max_force_n=1.0,
+                                          max_slew_n_per_s=1.0, fs=1.0,
+                                          previous_last=np.zeros(3))
+    assert limited.shape == (3, 0) and not clipped and info.peak_demand_n == 0.0
+    # counts are integers, the drive is double precision also for single-precision demands
+    forces = np.array([[0.0, 5.0, -7.0], [3.0, 3.0, 3.0], [-9.0, 9.0, 0.1]], dtype=np.float32)
+    limited, _, info = apply_limits(forces, max_force_n=4.0, max_slew_n_per_s=1e6, fs=1.0,
+                                    previous_last=np.zeros(3))
+    assert info.amplitude_clipped.dtype == np.int64 and info.slew_limited.dtype == np.int64
+    assert info.amplitude_clipped.tolist() == [2, 0, 2]
+    assert limited.dtype == np.float64
+    np.testing.assert_array_equal(limited, np.clip(forces.astype(np.float64), -4, 4))
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"previous_last": np.zeros(2)}, "previous_last"),
+    ({"max_force_n": -1.0}, "max_force_n"),
+    ({"max_slew_n_per_s": -1.0}, "max_slew_n_per_s"),
+])
+def test_limit_errors_name_the_parameter(kwargs: dict[str, object], message: str) -> None:
+    args: dict[str, object] = {"max_force_n": 1.0, "max_slew_n_per_s": 1.0, "fs": 1.0,
+                               "previous_last": np.zeros(3), **kwargs}
+    with pytest.raises(ValueError, match=message):
+        apply_limits(np.zeros((3, 4)), **args)  # type: ignore[arg-type]

@@ -536,3 +536,32 @@ def test_a_cost_at_the_floor_or_at_the_ratio_is_not_rising() -> None:
     assert det.update(start, 4.0 + 1e-9, at_limit=False).reason == "rising cost"
     one = DivergenceDetector(limit_revs=1)
     assert one.update(one.reset(), 1.0, at_limit=True).reason == "force limit"
+
+
+def test_bandlimited_model_is_the_oscillators_frequency_response() -> None:
+    orders = np.array([1, 16, 103, 200])
+    omega = 2 * np.pi * orders * SHAFT_HZ
+    expected = -(omega**2) / (K0 - MASS * omega**2 + 1j * DAMPING * omega)
+    np.testing.assert_allclose(model_secondary_path(orders, **MESH, measurement="bandlimited"),
+                               expected, rtol=1e-14)
+
+
+def test_small_and_undamped_parameters_are_valid() -> None:
+    # values in (0, 1] are physical (a light gear, a slow shaft); ζ = 0 is undamped
+    g = model_secondary_path([1], mass_kg=0.5, damping_ratio=0.0, k0_n_per_m=0.8,
+                             shaft_hz=0.1, fs=1.0, measurement="bandlimited")
+    omega = 2 * np.pi * 0.1
+    np.testing.assert_allclose(g, [-(omega**2) / (0.8 - 0.5 * omega**2)], rtol=1e-14)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"mass_kg": 0.0}, "mass_kg=0.0"), ({"k0_n_per_m": 0.0}, "k0_n_per_m=0.0"),
+    ({"shaft_hz": 0.0}, "shaft_hz=0.0"), ({"fs": 0.0}, "fs=0.0"),
+    ({"damping_ratio": -0.01}, "damping_ratio"),
+    ({"orders": [0, 16]}, "orders"), ({"orders": [-16]}, "orders"),
+    ({"orders": [[16]]}, "orders"),
+])
+def test_model_errors_name_the_parameter(kwargs: dict[str, Any], message: str) -> None:
+    args = {"orders": [16], **MESH, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        model_secondary_path(**args)
