@@ -258,3 +258,43 @@ def test_hysteresis_clears_back_to_the_initial_state_and_raises_again() -> None:
     assert change is None and h == fd.Hysteresis(clear_revs=2)
     h, change = h.update(True)
     assert change == "raise"
+
+
+def test_ringing_compensation_turns_a_decay_back_into_its_kick() -> None:
+    # e[n] = a^(n − k) from a kick at k, periodic over the revolution: s = e[n] − a·e[n−1]
+    # is the kick alone (to the wrap-around term a^n, negligible here)
+    n, k, a = 360, 100, 0.8
+    power = a ** ((np.arange(n) - k) % n)
+    s = fd.ringing_compensated(power, a)
+    expected = np.zeros(n)
+    expected[k] = 1.0 - a**n
+    np.testing.assert_allclose(s, expected, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [360, 720])
+def test_locate_reaches_max_span_and_half_the_peak(n: int) -> None:
+    step = 360.0 / n
+    angles = step * np.arange(n)
+    s = np.zeros(n)
+    peak, edge = int(100 / step), int(145 / step)  # 45° apart: the default max_span_deg
+    s[peak], s[edge] = 1.0, 0.5  # exactly half the peak counts
+    loc = fd.locate(s, angles)
+    assert loc.span_deg == (100.0, 145.0) and loc.peak_index == peak
+    assert loc.angle_deg == pytest.approx(122.5)
+    s[edge], s[edge + 1] = 0.0, 0.9  # 45° + one sample away: out of reach
+    assert fd.locate(s, angles).span_deg == (100.0, 100.0)
+    assert fd.locate(s, angles, max_span_deg=45.0 + step).span_deg == (100.0, 145.0 + step)
+    s[edge + 1], s[edge - 1] = 0.0, 0.5  # just inside
+    assert fd.locate(s, angles).span_deg == (100.0, 145.0 - step)
+
+
+def test_tooth_index_boundaries() -> None:
+    # tooth i spans [i, i+1)·22.5° for 16 teeth, periodic in the angle
+    assert [fd.tooth_index(a, 16) for a in (0.0, 22.5 - 1e-9, 22.5, 337.5, 359.99)] == [
+        0, 0, 1, 15, 15]
+    assert fd.tooth_index(-1.0, 16) == 15 and fd.tooth_index(360.0 + 23.0, 16) == 1
+
+
+def test_a_perfectly_quiet_one_revolution_baseline_is_valid() -> None:
+    base = fd.Baseline(0.0, 0.0, 1)
+    assert fd.Baseline.from_json(base.to_json()) == base
