@@ -366,3 +366,16 @@ def test_limit_errors_name_the_parameter(kwargs: dict[str, object], message: str
                                "previous_last": np.zeros(3), **kwargs}
     with pytest.raises(ValueError, match=message):
         apply_limits(np.zeros((3, 4)), **args)  # type: ignore[arg-type]
+
+
+def test_zero_limits_are_valid_and_hold_the_drive() -> None:
+    # max force 0: no drive at all; max slew 0: the drive stays where it was
+    forces = np.array([[1.0, -2.0, 3.0], [0.5, 0.5, 0.5], [-4.0, 0.0, 4.0]])
+    limited, clipped, info = apply_limits(forces, max_force_n=0.0, max_slew_n_per_s=1e6,
+                                          fs=1.0, previous_last=np.zeros(3))
+    assert clipped and not np.any(limited)
+    assert info.amplitude_clipped.tolist() == [3, 3, 2]
+    held, clipped, _ = apply_limits(forces, max_force_n=10.0, max_slew_n_per_s=0.0, fs=1.0,
+                                    previous_last=np.array([1.0, 2.0, 3.0]))
+    assert clipped
+    np.testing.assert_array_equal(held, np.repeat([[1.0], [2.0], [3.0]], 3, axis=1))
