@@ -49,12 +49,14 @@ bench: $(STAMP) $(BENCH_VENV)/.installed-stamp
 	$(PY) bench/control_loop.py --quick
 
 # mutation testing of common/ (pyproject.toml's [tool.mutmut]: which modules, which unit tests);
-# not part of `make test`: ≈ 2 h with one worker on a loaded 2-core machine. `make mutation`
-# resumes an interrupted run; MUTMUT_ARGS="--max-children 1" limits the workers, and mutant names
-# select some (MUTMUT_ARGS='"meshguard.common.dsp.gear_metrics.*"'); `$(VENV)/bin/mutmut browse`
-# (or `mutmut show NAME`) shows the survivors. PYTHONPATH is dropped so that `meshguard` can only
-# come from mutants/ (mutmut puts it first on sys.path). The table: per module of common/,
-# score = (killed + timeout) / total; "other" counts no tests, not checked, suspicious, ...
+# not part of `make test`: 2494 mutants (the 1814 of allocation, actuators, fault detection,
+# harmonic control and gear metrics took 32 min with one worker on a loaded 2-core machine).
+# `make mutation` resumes an interrupted run; MUTMUT_ARGS="--max-children 1" limits the workers,
+# and mutant names select some (MUTMUT_ARGS='"meshguard.common.dsp.gear_metrics.*"');
+# `$(VENV)/bin/mutmut browse` (or `mutmut show NAME`) shows the survivors. PYTHONPATH is dropped
+# so that `meshguard` can only come from mutants/ (mutmut puts it first on sys.path). The table,
+# per module of common/: score = (killed + timeout) / total; "other" is no tests, not checked,
+# suspicious, ...
 MUTATION_STAMP := $(VENV)/.mutation-stamp
 MUTMUT_ARGS ?=
 $(MUTATION_STAMP): $(STAMP)
