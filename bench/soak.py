@@ -35,7 +35,8 @@ long enough. So the gear is healthy while faults are injected and cracks once, a
 revolution of a known epoch. Exactly one true alarm is expected: the first ``tooth_fault``
 alarm raised in the cracked plant's epoch at a revolution ≥ the onset (its tooth and angle are
 shown beside the crack's). ``indicator_excursion`` alarms raised there from the onset on are
-the crack's too and listed as such. Every other alarm-severity raise is a **false alarm** (a
+the crack's too and listed as such, and so is a forged stream's ``sensor_conflict`` alarm
+raised in its window. Every other alarm-severity raise is a **false alarm** (a
 second raise of the crack's ``tooth_fault`` included); warnings (``watchdog``,
 ``sensor_gap``, ``store_failed``, …) are listed by kind and the fault whose window they fell
 in.
@@ -739,8 +740,13 @@ def summarize(soak: Soak, history: list[dict[str, Any]] | None, history_error: s
     true = next((a for a in cracked if a["kind"] == "tooth_fault"
                  and a["severity"] == "alarm"), None)
     crack_indicators = [a for a in cracked if a["kind"] == "indicator_excursion"]
+    # a forged stream's own alarm is true: two live streams on the rig (one expected a forgery)
+    forged = [(f.t_wall, f.t_wall + f.t_end - f.t_mono) for f in soak.faults
+              if f.kind == "forged stream"]
+    conflicts = [a for a in raised if a["kind"] == "sensor_conflict"
+                 and any(lo <= a["t_ns"] / 1e9 < hi for lo, hi in forged)]
     false = [a for a in raised if a["severity"] == "alarm" and a is not true
-             and a not in crack_indicators]
+             and a not in crack_indicators and a not in conflicts]
     memory = []
     for service in ("router", *SERVICES):
         runs = sorted((s for name, s in timeline.rss.values() if name == service and s),
@@ -768,7 +774,8 @@ def summarize(soak: Soak, history: list[dict[str, Any]] | None, history_error: s
         "alerts_lost": sorted(set(live) - set(stored)) if history is not None else [],
         "history_only": sorted(set(stored) - set(live)),
         "true_alarm": true, "true_alarm_in_history": bool(true and true["id"] in stored),
-        "crack_indicator_alarms": crack_indicators, "false_alarms": false,
+        "crack_indicator_alarms": crack_indicators, "forgery_alarms": conflicts,
+        "false_alarms": false,
         "false_by_kind": by_kind(windows(soak, false)),
         "warnings_by_kind": by_kind(windows(soak, [a for a in raised
                                                    if a["severity"] == "warning"])),
@@ -824,6 +831,8 @@ def print_report(r: dict[str, Any]) -> None:
             name if n == 1 else f"{name} ×{n}" for name, n in w.items()) + ")"
             for kind, w in groups.items()) or " none"
 
+    print(f"  the forged streams' sensor_conflict alarms: {len(r['forgery_alarms'])} "
+          f"(one a forgery expected)")
     print(f"  FALSE ALARMS: {len(r['false_alarms'])}{listing(r['false_by_kind'])}")
     print(f"  warnings raised:{listing(r['warnings_by_kind'])}")
     print(table([[*key, str(n)] for key, n in r["alert_counts"]],
