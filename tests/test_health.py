@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -17,8 +18,8 @@ from meshguard.common.transport.bus import (
     Received,
     SampleInbox,
     StreamInbox,
-    serving_health,
 )
+from meshguard.common.transport.viewer import ZenohViewerBus
 from meshguard.common.wire import health, keys
 from meshguard.common.wire.messages import (
     ActuatorDrive,
@@ -207,14 +208,16 @@ def test_cli_status_prints_the_table_and_json(router: str, spawn: Spawn,
     assert found["health"]["counters"]["published/actuator/drive"] == 0
 
 
-def test_a_service_on_a_plain_session_serves_its_health(session_as: SessionAs) -> None:
-    """The read-only services (dashboard, exporter, notify) hold a session, not a bus: they
-    serve a :class:`HealthSource` of their inboxes with ``serving_health``; the viewer
-    identity may answer on their keys (deploy/router.json5)."""
+def test_a_read_only_tool_serves_its_health(session_as: SessionAs, router: str,
+                                           creds: Path) -> None:
+    """The read-only services (dashboard, exporter, notify) hold a viewer bus, not a service
+    bus: they serve a :class:`HealthSource` of their inboxes with its ``declare_alive``; the
+    viewer identity may answer on their keys (deploy/router.json5)."""
     inbox = Inbox("notify")
     inbox.decode(Received(keys.topic(RIG, keys.MONITOR_ALERTS), b"\x00"), ControlCommand)
     source = HealthSource(RIG, "notify", inboxes=[inbox], hooks=[lambda: {"delivered": 2}])
-    with serving_health(session_as("viewer"), source):
+    with ZenohViewerBus(router, "notify", creds) as bus:
+        bus.declare_alive(source)
         replies = list(session_as("viewer").get(keys.health(RIG, "notify"), timeout=5.0))
     assert len(replies) == 1 and replies[0].ok is not None, replies
     h = decode(replies[0].ok.payload.to_bytes(), Health, key=str(replies[0].ok.key_expr))

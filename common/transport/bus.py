@@ -355,8 +355,8 @@ class HealthResponder(QueryInbox):
 class HealthSource:
     """What a service's health is made of: its publishers (topic → publisher), inboxes,
     counter hooks (called on the health thread: they must only read) and this process's
-    :class:`~meshguard.common.wire.health.LastError`. A :class:`Bus` keeps one; a service on a plain
-    session makes its own and serves it with :func:`serving_health`."""
+    :class:`~meshguard.common.wire.health.LastError`. A :class:`Bus` keeps one; a read-only
+    tool makes its own and serves it with its viewer bus's ``declare_alive``."""
 
     rig: str
     service: str
@@ -750,19 +750,6 @@ def declare_presence(session: zenoh.Session, source: HealthSource
     token = session.liveliness().declare_token(
         keys.alive(source.rig, source.service, os.getpid()))
     return responder, [queryable, token]
-
-
-@contextlib.contextmanager
-def serving_health(session: zenoh.Session, source: HealthSource) -> Iterator[HealthResponder]:
-    """Answer ``meshguard/<rig>/health/<service>`` from ``source`` on a plain ``session``
-    until the block ends (no token: :func:`declare_presence` declares both)."""
-    responder, queryable = _serve_health(session, source)
-    try:
-        yield responder
-    finally:
-        with contextlib.suppress(zenoh.ZError):
-            queryable.undeclare()
-        responder.close()
 
 
 def open_session(endpoint: str, service: str, credentials: Path, *, stop: threading.Event,
